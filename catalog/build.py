@@ -25,7 +25,7 @@ from .store import District, DistrictCatalog
 class Task:
     """One artefact to make: ``run(path)`` writes it and returns its projection (or None)."""
 
-    slug: str
+    slug: str | None  # None: an artefact of the whole catalog
     key: str
     path: Path
     params: dict[str, Any]
@@ -105,13 +105,115 @@ def patch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True) -> list[T
     return tasks
 
 
-#: Stages in order; later capabilities add theirs here.
-STAGES: dict[str, Callable[..., list[Task]]] = {"fetch": fetch_tasks, "patches": patch_tasks}
+#: The classifier stage: the paper's model on the reference patches of every district,
+#: tested on the query patches.
+CLASSIFIER_PARAMS = {"backbone": "vgg16", "weights": "auto", "window": 500, "views": 1, "seed": 0}
+
+
+def classifier_tasks(cat: DistrictCatalog, districts: list[District], quiet: bool = True,
+                     backbone: str | None = None) -> list[Task]:
+    """One district classifier for the catalog, trained on the reference patches, tested on the query ones."""
+    ref = [d.artefacts.get("reference-patches") for d in districts]
+    qry = [d.artefacts.get("query-patches") for d in districts]
+    if len(districts) < 2 or None in ref:
+        return []
+    p = {**CLASSIFIER_PARAMS, **({"backbone": backbone} if backbone else {})}
+    params = {"stage": "classifier", **p, "districts": [d.slug for d in districts],
+              "patches_sha256": [a.sha256 for a in ref]}
+
+    def run(out: Path) -> None:
+        from localize.backbones import load_backbone
+        from localize.classifier import evaluate_classifier, plot_confusion, train_classifier
+
+        b = load_backbone(p["backbone"], p["weights"])
+        clf, _ = train_classifier(b, [a.path for a in ref], views=p["views"], seed=p["seed"])
+        if None not in qry:
+            m = evaluate_classifier(clf, [a.path for a in qry], b)
+            clf.meta["test"] = {"protocol": "query rendering, jittered windows", "accuracy": m["accuracy"],
+                                "patches": int(sum(v["support"] for v in m["per_district"].values())),
+                                "per_district": m["per_district"], "confusion_matrix": m["confusion_matrix"]}
+            plot_confusion(m, out.with_name(f"{out.stem}-confusion.png"),
+                           f"{p['backbone']}, {p['window']} px, cross-provider: {m['accuracy']:.1%}")
+        clf.save(out)
+        return None
+
+    name = f"classifier-{p['backbone']}-{p['window']}.pt"
+    return [Task(None, "classifier", cat.root / name, params, ["model", "classifier"], run)]
+
+
+#: The index stage: a dense, compact feature store of each district's reference map.
+INDEX_PARAMS = {"backbone": "vgg16", "weights": "auto", "tap": "block4_pool", "window": 500, "stride": 50,
+                "mode": "dense", "descriptor": "compact"}
+
+
+def index_tasks(cat: DistrictCatalog, d: District, quiet: bool = True) -> list[Task]:
+    """The index stage: the reference map's feature store (``store-LAYER.h5``)."""
+    art = d.artefacts.get("reference-map")
+    if art is None:
+        return []
+    p = INDEX_PARAMS
+    params = {"stage": "index", "map_sha256": art.sha256, **p}
+
+    def run(out: Path) -> None:
+        from localize.backbones import load_backbone
+        from localize.featurestore import build_store
+
+        build_store(art.path, out, load_backbone(p["backbone"], p["weights"]), tap=p["tap"], window=p["window"],
+                    stride=p["stride"], mode=p["mode"], descriptor=p["descriptor"], district=d.slug, overwrite=True)
+        return None
+
+    return [Task(d.slug, f"store-{p['tap']}", cat.root / d.slug / f"store-{p['tap']}.h5", params,
+                 ["data", "index"], run)]
+
+
+#: The retrieval stage: jittered query-provider windows against every district's store.
+RETRIEVAL_PARAMS = {"per_district": 6, "top_k": 5, "refine": True, "seed": 0}
+
+
+def retrieval_tasks(cat: DistrictCatalog, districts: list[District], quiet: bool = True,
+                    backbone: str | None = None) -> list[Task]:
+    """Errors in metres of every district's query windows (``retrieval.json``; GeoJSON positions beside it)."""
+    key = f"store-{INDEX_PARAMS['tap']}"
+    stores = [d.artefacts.get(key) for d in districts]
+    qmaps = [d.artefacts.get("query-map") for d in districts]
+    if not districts or None in stores or None in qmaps:
+        return []
+    params = {"stage": "retrieval", **RETRIEVAL_PARAMS, "stores_sha256": [a.sha256 for a in stores]}
+
+    def run(out: Path) -> None:
+        import json
+
+        from geotiles.files import atomic_write_bytes
+        from localize.backbones import load_backbone
+        from localize.evaluation import evaluate_retrieval, markdown_table
+
+        r = evaluate_retrieval([(s.path, q.path) for s, q in zip(stores, qmaps)],
+                               load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"]), **RETRIEVAL_PARAMS)
+        res = r["results"]
+        atomic_write_bytes(out.with_name("positions.geojson"), (json.dumps(r["positions"]) + "\n").encode())
+        atomic_write_bytes(out.with_suffix(".md"), markdown_table(res, f"{INDEX_PARAMS['tap']}, "
+                                                                       f"{INDEX_PARAMS['window']} px").encode())
+        atomic_write_bytes(out, (json.dumps(res, indent=2) + "\n").encode())
+        return None
+
+    return [Task(None, "retrieval", cat.root / "retrieval.json", params, ["metadata", "evaluation"], run)]
+
+
+#: Stages in order; later capabilities add theirs here. A per-district stage maps one district
+#: to its tasks; a catalog stage (in CATALOG_STAGES) maps every district to tasks of the whole catalog.
+STAGES: dict[str, Callable[..., list[Task]]] = {"fetch": fetch_tasks, "patches": patch_tasks,
+                                                "classifier": classifier_tasks, "index": index_tasks,
+                                                "retrieval": retrieval_tasks}
+CATALOG_STAGES = {"classifier", "retrieval"}
 
 
 def build(root: str | Path, *, stages: list[str] | None = None, jobs: int = 1, quiet: bool = True,
-          log: Callable[[str], None] | None = None, districts: list[str] | None = None) -> BuildReport:
-    """Build every stage (or ``stages``) for every district (or ``districts``) of the catalog at ``root``."""
+          log: Callable[[str], None] | None = None, districts: list[str] | None = None,
+          backbone: str | None = None) -> BuildReport:
+    """Build every stage (or ``stages``) for every district (or ``districts``) of the catalog at ``root``.
+
+    ``backbone`` overrides the classifier stage's (``vgg16``, the paper's).
+    """
     t0 = time.perf_counter()
     cat = DistrictCatalog.open(root)
     names = stages or list(STAGES)
@@ -119,23 +221,29 @@ def build(root: str | Path, *, stages: list[str] | None = None, jobs: int = 1, q
     lock = threading.Lock()
     for stage in names:
         tasks = []
-        for slug in districts or cat.slugs():
-            d = cat.district(slug)
-            cat.district_dir(slug)
-            tasks.extend(STAGES[stage](cat, d, quiet=quiet))
+        if stage in CATALOG_STAGES:
+            tasks.extend(STAGES[stage](cat, cat.districts(), quiet=quiet, backbone=backbone))
+        else:
+            for slug in districts or cat.slugs():
+                d = cat.district(slug)
+                cat.district_dir(slug)
+                tasks.extend(STAGES[stage](cat, d, quiet=quiet))
         todo = []
         for t in tasks:
             if cat.up_to_date(t.slug, t.key, t.params):
-                report.skipped.append(f"{t.slug}/{t.key}")
+                report.skipped.append(f"{t.slug or cat.root.name}/{t.key}")
             else:
                 todo.append(t)
 
         def do(task: Task) -> str:
             projection = task.run(task.path)
             with lock:
-                cat.record(task.slug, task.key, task.path, task.roles, {"parameters": task.params},
-                           projection=projection)
-            return f"{task.slug}/{task.key}"
+                if task.slug is None:
+                    cat.record_city(task.key, task.path, task.roles, {"parameters": task.params})
+                else:
+                    cat.record(task.slug, task.key, task.path, task.roles, {"parameters": task.params},
+                               projection=projection)
+            return f"{task.slug or cat.root.name}/{task.key}"
 
         with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
             futures = [pool.submit(do, t) for t in todo]

@@ -97,8 +97,10 @@ def catalog_add(slug, root, name, bbox, geojson, reference, query, zoom):
 @click.option("--stage", "stages", multiple=True, help="Only these stages (repeatable).")
 @click.option("--district", "districts", multiple=True, help="Only these districts (repeatable).")
 @click.option("--jobs", "-j", type=click.IntRange(1, 32), default=2, show_default=True)
+@click.option("--backbone", type=click.Choice(["vgg16", "efficientnet-lite0"]), default=None,
+              help="Backbone of the classifier stage [default: vgg16, the paper's].")
 @geotiles_cli.quiet_option
-def build_cmd(root, stages, districts, jobs, quiet):
+def build_cmd(root, stages, districts, jobs, backbone, quiet):
     """Build every stage for every district of the catalog at ROOT (skips what is up to date)."""
     from .build import STAGES, build
 
@@ -106,8 +108,51 @@ def build_cmd(root, stages, districts, jobs, quiet):
         if s not in STAGES:
             raise click.UsageError(f"unknown stage {s!r}: use {', '.join(STAGES)}")
     rep = build(root, stages=list(stages) or None, districts=list(districts) or None, jobs=jobs, quiet=True,
-                log=None if quiet else (lambda m: click.echo(m, err=True)))
+                backbone=backbone, log=None if quiet else (lambda m: click.echo(m, err=True)))
     click.echo(rep.line())
+
+
+def _windows(ctx, param, value: str) -> list[int]:
+    try:
+        ws = [int(v) for v in value.split(",") if v.strip()]
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated pixel sizes, got {value!r}") from None
+    if not ws or min(ws) < 32:
+        raise click.BadParameter("give window sizes of at least 32 px, e.g. 200,300,400,500,600")
+    return ws
+
+
+@dus.command("sweep")
+@catalog_option
+@click.option("--windows", callback=_windows, default="200,300,400,500,600", show_default=True,
+              help="Window sizes (px), comma-separated.")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Folder for the patch files, models, sweep.json and sweep.png.")
+@click.option("--backbone", type=click.Choice(["vgg16", "efficientnet-lite0"]), default="vgg16", show_default=True)
+@click.option("--weights", default="auto", show_default=True, help="PATH, torchvision, packaged or auto.")
+@click.option("--train-per-district", type=click.IntRange(2), default=40, show_default=True)
+@click.option("--test-per-district", type=click.IntRange(1), default=30, show_default=True)
+@click.option("--views", type=click.IntRange(0, 16), default=1, show_default=True)
+@click.option("--fine-tune", is_flag=True, help="Also retrain VGG16's last conv block.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@geotiles_cli.quiet_option
+def sweep_cmd(root, windows, out, backbone, weights, train_per_district, test_per_district, views, fine_tune, seed,
+              quiet):
+    """One district classifier per window size: accuracy against window (the paper's Fig. 3)."""
+    from localize.backbones import load_backbone
+    from localize.sweep import sweep
+
+    from .store import DistrictCatalog
+
+    ds = DistrictCatalog.open(root).districts()
+    missing = [d.slug for d in ds if not {"reference-map", "query-map"} <= set(d.artefacts)]
+    if missing:
+        raise click.UsageError(f"districts {missing} have no reference and query maps: run dus build {root} --stage fetch")
+    r = sweep([d.artefacts["reference-map"].path for d in ds], [d.artefacts["query-map"].path for d in ds],
+              [d.slug for d in ds], windows, out, load_backbone(backbone, weights),
+              train_per_district=train_per_district, test_per_district=test_per_district, views=views, seed=seed,
+              fine_tune=fine_tune, log=None if quiet else (lambda m: click.echo(m, err=True)))
+    click.echo(json.dumps({"out": str(out), "accuracy": {row["window_px"]: row["accuracy"] for row in r["rows"]}}))
 
 
 @dus.command("demo")

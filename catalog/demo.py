@@ -81,7 +81,7 @@ def run_demo(out: str | Path = "demo-out", *, size_px: int = DEMO_SIZE_PX, jobs:
         shutil.rmtree(cat_dir)
     thumbs = out / "thumbnails"
     thumbs.mkdir(exist_ok=True)
-    report: dict = {"city": "synthetic7", "district_size_px_at_zoom17": size_px, "stages": {}}
+    report: dict = {"city": "synthetic7", "district_size_px_at_zoom17": size_px, "stages": {}, "out": str(out)}
     with TileServer(SyntheticCity("synthetic7", "reference", size_px).tile_bytes) as ref_srv, \
             TileServer(SyntheticCity("synthetic7", "query", size_px).tile_bytes) as qry_srv:
         log(f"serving the synthetic city: reference {ref_srv.template()}  query {qry_srv.template()}")
@@ -120,6 +120,7 @@ def run_demo(out: str | Path = "demo-out", *, size_px: int = DEMO_SIZE_PX, jobs:
         **{k: round(v, 3) for k, v in colour_histogram_baseline(train, ytr, test, yte).items()},
     }
     report["stages"]["classifier"] = classifier_stage(cat, out, backbone, log)
+    report["stages"]["retrieval"] = retrieval_stage(cat, out, log)
     report["seconds"] = round(time.perf_counter() - t0, 1)
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "report.md").write_text(markdown_report(report))
@@ -128,39 +129,47 @@ def run_demo(out: str | Path = "demo-out", *, size_px: int = DEMO_SIZE_PX, jobs:
 
 
 def classifier_stage(cat: DistrictCatalog, out: Path, backbone: str, log: Callable[[str], None]) -> dict:
-    """Patches (500 px, balanced, reference; jittered, query), a district classifier, its test."""
-    import numpy as np
-
-    from geotiles.patches import write_patches
-    from localize.backbones import load_backbone
-    from localize.classifier import DistrictClassifier, metrics, plot_confusion, pooled_features, train_head
+    """``dus build``'s patch and classifier stages: train on the reference patches, test on the query ones."""
+    import json as _json
 
     t = time.perf_counter()
-    ds = cat.districts()
-    ref = [d.artefacts["reference-map"].path for d in ds]
-    qry = [d.artefacts["query-map"].path for d in ds]
-    names = [d.slug for d in ds]
-    pdir = out / "patches"
-    pdir.mkdir(exist_ok=True)
-    tr = write_patches(ref, pdir / "reference-500.h5", window=500, balance=36, resize=224, names=names, overwrite=True)
-    te = write_patches(qry, pdir / "query-500.h5", window=500, stride=100, jitter=50, seed=1, resize=224, names=names,
-                       overwrite=True)
-    log(f"patches: {tr.patches} reference (train), {te.patches} query (test)")
-    b = load_backbone(backbone)
-    x0, y0, classes = pooled_features(b, tr.path)
-    x1, y1, _ = pooled_features(b, tr.path, view=1)
-    xt, yt, tclasses = pooled_features(b, te.path)
-    head, hist = train_head(np.vstack([x0, x1]), np.concatenate([y0, y1]), classes, seed=0)
-    clf = DistrictClassifier(head, {"classes": classes, "backbone": b.describe(), "tap": b.default_tap,
-                                    "channels": int(x0.shape[1]), "window_px": 500, "input_px": 224})
-    clf.save(out / f"classifier-{backbone}-500.pt")
-    yt = np.array([classes.index(c) for c in tclasses])[yt]
-    m = metrics(yt, clf.predict_features(xt).argmax(1), classes)
-    plot_confusion(m, out / "confusion.png", f"{backbone}, 500 px, cross-provider: {m['accuracy']:.1%}")
-    log(f"district classifier ({backbone}): cross-provider accuracy {m['accuracy']:.1%}")
-    return {"backbone": backbone, "window_px": 500, "train_patches": tr.patches, "test_patches": te.patches,
-            "train_accuracy": round(hist["train_accuracy"], 4), "cross_provider_accuracy": round(m["accuracy"], 4),
+    build(cat.root, stages=["patches", "classifier"], backbone=backbone, quiet=True)
+    cat = DistrictCatalog.open(cat.root)
+    model = cat.city_artefacts()["classifier"].path
+    meta = _json.loads(model.with_suffix(".json").read_text())
+    shutil.copyfile(model.with_name(f"{model.stem}-confusion.png"), out / "confusion.png")
+    test = meta["test"]
+    log(f"district classifier ({backbone}): cross-provider accuracy {test['accuracy']:.1%}")
+    return {"backbone": backbone, "window_px": meta["window_px"], "model": str(model.relative_to(out)),
+            "train_patches": sum(_patch_count(p) for p in meta["train_patches"]), "test_patches": test["patches"],
+            "train_accuracy": round(meta["train_accuracy"], 4), "cross_provider_accuracy": round(test["accuracy"], 4),
             "seconds": round(time.perf_counter() - t, 1)}
+
+
+def retrieval_stage(cat: DistrictCatalog, out: Path, log: Callable[[str], None]) -> dict:
+    """``dus build``'s index and retrieval stages: a feature store per district, query windows
+    localized against it, positions written as GeoJSON."""
+    import json as _json
+
+    t = time.perf_counter()
+    build(cat.root, stages=["index", "retrieval"], quiet=True)
+    res = _json.loads((cat.root / "retrieval.json").read_text())
+    shutil.copyfile(cat.root / "positions.geojson", out / "positions.geojson")
+    shutil.copyfile(cat.root / "retrieval.md", out / "retrieval.md")
+    a = res["all"]
+    log(f"retrieval: median {a['retrieval']['median_m']:.1f} m, refined median {a['refined']['median_m']:.1f} m "
+        f"over {a['retrieval']['count']} query windows")
+    return {"queries": a["retrieval"]["count"], "retrieval": a["retrieval"], "refined": a["refined"],
+            "seconds_per_query": round(res["seconds_per_query"], 2), "store": res["store"],
+            "bytes_per_patch": next(iter(res["districts"].values()))["store_bytes_per_patch"],
+            "positions": "positions.geojson", "seconds": round(time.perf_counter() - t, 1)}
+
+
+def _patch_count(path: str) -> int:
+    import h5py
+
+    with h5py.File(path) as h5:
+        return int(h5["label"].shape[0])
 
 
 def markdown_report(r: dict) -> str:
@@ -183,6 +192,18 @@ def markdown_report(r: dict) -> str:
                   f"{c['train_patches']} reference patches of {c['window_px']} px, tested on {c['test_patches']} "
                   f"jittered query patches: **{c['cross_provider_accuracy']:.1%}** (colour alone: "
                   f"{b['knn']:.1%}).", "", "![confusion](confusion.png)", ""]
+    q = r["stages"].get("retrieval")
+    if q:
+        lines += ["## Where in the district?", "",
+                  f"Each district's reference map is indexed densely ({q['store']['tap']}, "
+                  f"{q['store']['window_px']} px windows every {q['store']['stride_px']:.0f} px, "
+                  f"{q['bytes_per_patch']} bytes per window). {q['queries']} query windows cut from the query rendering "
+                  f"at random places are localized: retrieval alone **{q['retrieval']['mean_m']:.1f} m mean, "
+                  f"{q['retrieval']['median_m']:.1f} m median**; refined **{q['refined']['mean_m']:.1f} m mean, "
+                  f"{q['refined']['median_m']:.1f} m median** ({q['seconds_per_query']} s per query). "
+                  "The query rendering is misregistered by 4.3 m on purpose, so a few metres is the floor. "
+                  "Predicted positions: [positions.geojson](positions.geojson).", "",
+                  (Path(r["out"]) / "retrieval.md").read_text() if "out" in r else "", ""]
     for name, s in r["stages"].items():
         lines.append(f"- stage `{name}`: {s}")
     lines += ["", f"Total: {r['seconds']} s.", ""]

@@ -216,10 +216,35 @@ class DistrictCatalog:
         self.save_item(item)
         return self.district(slug).artefacts[key]
 
-    def up_to_date(self, slug: str, key: str, params: dict[str, Any], verify: bool = False) -> bool:
-        """Whether ``key`` was built with ``params`` and its file is still there, unchanged in size
-        (and checksum, with ``verify``)."""
-        art = self.district(slug).artefacts.get(key)
+    def record_city(self, key: str, path: str | Path, roles: list[str], provenance: dict[str, Any]) -> Artefact:
+        """Record a file built from every district (a classifier, a report) on the catalog itself.
+
+        The file lies in the catalog folder; it is listed under ``dus:artefacts``.
+        """
+        path = Path(path)
+        arts = dict(self.stac.extra_fields.get("dus:artefacts") or {})
+        arts[key] = {"href": f"./{path.name}", "roles": roles, "file:size": path.stat().st_size,
+                     "file:checksum": "1220" + sha256_file(path),
+                     "dus:provenance": {"date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+                                        "tool_version": __version__, **provenance}}
+        self.stac.extra_fields["dus:artefacts"] = json.loads(json.dumps(arts))
+        self._normalize()
+        self._write(self.root / "catalog.json", self.stac.to_dict(transform_hrefs=True, include_self_link=False))
+        return self.city_artefacts()[key]
+
+    def city_artefacts(self) -> dict[str, Artefact]:
+        """Files built from every district, by key."""
+        out = {}
+        for key, a in (self.stac.extra_fields.get("dus:artefacts") or {}).items():
+            out[key] = Artefact(key, self.root / Path(a["href"]).name, a["file:checksum"][4:], int(a["file:size"]),
+                                a.get("dus:provenance", {}))
+        return out
+
+    def up_to_date(self, slug: str | None, key: str, params: dict[str, Any], verify: bool = False) -> bool:
+        """Whether ``key`` (of district ``slug``, or of the catalog when None) was built with
+        ``params`` and its file is still there, unchanged in size (and checksum, with ``verify``)."""
+        arts = self.city_artefacts() if slug is None else self.district(slug).artefacts
+        art = arts.get(key)
         if art is None or not art.path.is_file():
             return False
         if art.provenance.get("parameters") != json.loads(json.dumps(params)):

@@ -166,10 +166,10 @@ def _write_tiles(
 
 
 def _copy_blocks(src: rasterio.io.DatasetReader, dst_path: Path, profile: dict) -> None:
-    """Copy ``src`` (a file or a VRT) to a new GeoTIFF block by block, masks included."""
+    """Copy the RGB bands of ``src`` (a file or a VRT) to a new GeoTIFF block by block, masks included."""
     with rasterio.open(dst_path, "w", **profile) as dst:
         for _, window in dst.block_windows(1):
-            dst.write(src.read(window=window), window=window)
+            dst.write(src.read((1, 2, 3), window=window), window=window)
             dst.write_mask(src.dataset_mask(window=window), window=window)
 
 
@@ -371,3 +371,31 @@ def _reproject(src_path: Path, out: Path, dst_crs: CRS, resolution: float | None
             _copy_blocks(vrt, warped, _tiff_profile(width, height, dst_crs, transform, compress))
     return warped
 
+
+
+def resample_map(src: str | Path, dst: str | Path, m_per_px: float, *, overwrite: bool = False,
+                 compress: str = "deflate") -> Path:
+    """Resample a district map to ``m_per_px`` true ground metres per pixel (geodesic, at its centre).
+
+    The CRS is kept; the pixel size in CRS units is scaled by target / current ground
+    resolution (so a Web Mercator map is not confused with metres). Area-averaged,
+    block by block, masks included; written to a temporary file, then renamed.
+    """
+    from .patches import ground_m_per_px, open_map
+
+    if not m_per_px > 0:
+        raise InvalidParameter(f"m_per_px must be > 0, got {m_per_px}")
+    out = check_output_path(dst, overwrite)
+    with open_map(src) as ds:
+        factor = m_per_px / ground_m_per_px(ds)
+        width, height = max(1, round(ds.width / factor)), max(1, round(ds.height / factor))
+        transform = ds.transform * Affine.scale(ds.width / width, ds.height / height)
+        tmp = temp_path(out, ".tif")
+        try:
+            with WarpedVRT(ds, crs=ds.crs, transform=transform, width=width, height=height,
+                           resampling=Resampling.average) as vrt:
+                _copy_blocks(vrt, tmp, _tiff_profile(width, height, ds.crs, transform, compress))
+            os.replace(tmp, out)
+        finally:
+            tmp.unlink(missing_ok=True)
+    return out

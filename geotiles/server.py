@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import re
 import socket
+import sys
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -133,6 +134,12 @@ class _Handler(BaseHTTPRequestHandler):
 
 class _TileHTTPServer(ThreadingHTTPServer):
     daemon_threads = True
+
+    def handle_error(self, request, client_address) -> None:
+        # a client that gave up (timeout, retry, shutdown) is not the server's error
+        if isinstance(sys.exc_info()[1], ConnectionError):
+            return
+        super().handle_error(request, client_address)
     allow_reuse_address = True
 
     def __init__(self, addr, source: TileSource, verbose: bool) -> None:

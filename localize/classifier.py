@@ -9,9 +9,12 @@ classes, the backbone, its weights and preprocessing, the tap and the window.
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import hashlib
 import json
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,31 +22,40 @@ import numpy as np
 import torch
 from torch import nn
 
-from .backbones import Backbone, check_compatible, load_backbone
+from .backbones import Backbone, check_compatible, load_backbone, tensor_digest
 from .errors import ModelError
 
 
-def _cache_path(patches: Path, backbone: Backbone, tap: str, view: int, seed: int) -> Path:
+def _cache_path(patches: Path, backbone: Backbone, tap: str, view: int, seed: int, pooled: bool) -> Path:
     st = patches.stat()
-    key = f"{patches.resolve()}|{st.st_size}|{st.st_mtime_ns}|{json.dumps(backbone.describe(), sort_keys=True)}|{tap}|{view}|{seed}"
+    key = (f"{patches.resolve()}|{st.st_size}|{st.st_mtime_ns}|{json.dumps(backbone.describe(), sort_keys=True)}"
+           f"|{tap}|{view}|{seed}|{'pooled' if pooled else 'maps'}")
     return patches.parent / f".{patches.stem}.feat-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npy"
 
 
 @torch.no_grad()
-def pooled_features(backbone: Backbone, patches: str | Path, tap: str | None = None, split: str | None = None,
-                    view: int = 0, seed: int = 0, batch: int = 16, cache: bool = True, progress=None) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """Globally average-pooled features (N, C) of a patch file, labels (N,) and class names.
+def backbone_features(backbone: Backbone, patches: str | Path | Sequence[str | Path], tap: str | None = None, split: str | None = None,
+                      view: int = 0, seed: int = 0, batch: int = 16, cache: bool = True, pooled: bool = True,
+                      progress=None) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Backbone outputs of a patch file, labels (N,) and class names.
 
-    ``view`` 0 is the patch itself; view k > 0 is an augmented copy (seeded rotation
-    in [-10, 10] degrees and flips). Features of every patch are cached; ``split`` selects after.
+    ``pooled``: globally average-pooled features (N, C) float32; else the whole
+    feature maps (N, C, h, w) as float16. ``view`` 0 is the patch itself; view k > 0
+    is an augmented copy (seeded rotation in [-10, 10] degrees and flips). Outputs of
+    every patch are cached beside the patch file; ``split`` selects after.
     """
     from geotiles.augment import Augment
     from geotiles.dataset import PatchDataset
 
+    if not isinstance(patches, (str, Path)):  # several files: their districts are matched by name
+        parts = [backbone_features(backbone, p, tap, split, view, seed, batch, cache, pooled, progress) for p in patches]
+        classes = list(dict.fromkeys(c for _, _, cs in parts for c in cs))
+        labels = [np.array([classes.index(c) for c in cs], np.int64)[y] for _, y, cs in parts]
+        return np.concatenate([f for f, _, _ in parts]), np.concatenate(labels), classes
     patches = Path(patches)
     tap = tap or backbone.default_tap
     full = PatchDataset(patches, transform=Augment(seed=seed, epoch=view) if view else None)
-    path = _cache_path(patches, backbone, tap, view, seed)
+    path = _cache_path(patches, backbone, tap, view, seed, pooled)
     if cache and path.is_file():
         feats = np.load(path)
     else:
@@ -51,7 +63,7 @@ def pooled_features(backbone: Backbone, patches: str | Path, tap: str | None = N
         for i in range(0, len(full), batch):
             imgs = torch.stack([full[j]["image"] for j in range(i, min(i + batch, len(full)))])
             f = backbone.features(imgs, tap)
-            out.append(f.mean(dim=(2, 3)).numpy().astype(np.float32))
+            out.append(f.mean(dim=(2, 3)).numpy().astype(np.float32) if pooled else f.numpy().astype(np.float16))
             if progress:
                 progress(min(i + batch, len(full)), len(full))
         feats = np.concatenate(out)
@@ -65,6 +77,13 @@ def pooled_features(backbone: Backbone, patches: str | Path, tap: str | None = N
         idx = np.array([r for _, r, _ in sel._index], np.int64)
         return feats[idx], labels[idx], full.classes
     return feats, labels, full.classes
+
+
+def pooled_features(backbone: Backbone, patches: str | Path | Sequence[str | Path], tap: str | None = None, split: str | None = None,
+                    view: int = 0, seed: int = 0, batch: int = 16, cache: bool = True,
+                    progress=None) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Globally average-pooled features (N, C), labels (N,) and class names (see :func:`backbone_features`)."""
+    return backbone_features(backbone, patches, tap, split, view, seed, batch, cache, True, progress)
 
 
 class DistrictHead(nn.Module):
@@ -82,19 +101,23 @@ class DistrictHead(nn.Module):
 
 @dataclass
 class DistrictClassifier:
-    """A trained head with everything needed to use it."""
+    """A trained head (and, when fine-tuned, the backbone's retrained last block) with its metadata."""
 
     head: DistrictHead
     meta: dict
+    tuned: dict[str, torch.Tensor] | None = None  # backbone tensors replaced by fine-tuning (torchvision keys)
 
     @property
     def classes(self) -> list[str]:
         return list(self.meta["classes"])
 
     def save(self, path: str | Path) -> None:
+        """Write ``path`` (state dict) and ``path.json`` (metadata), each atomically."""
         path = Path(path)
+        state = dict(self.head.state_dict())
+        state.update({f"backbone.{k}": v for k, v in (self.tuned or {}).items()})
         tmp = path.with_suffix(f".tmp{os.getpid()}")
-        torch.save(self.head.state_dict(), tmp)
+        torch.save(state, tmp)
         os.replace(tmp, path)
         side = path.with_suffix(".json")
         tmpj = side.with_suffix(f".tmp{os.getpid()}")
@@ -110,17 +133,22 @@ class DistrictClassifier:
         try:
             meta = json.loads(side.read_text())
             state = torch.load(path, map_location="cpu", weights_only=True)
+            tuned = {k[len("backbone."):]: v for k, v in state.items() if k.startswith("backbone.")}
             head = DistrictHead(int(meta["channels"]), len(meta["classes"]))
-            head.load_state_dict(state)
+            head.load_state_dict({k: v for k, v in state.items() if not k.startswith("backbone.")})
         except Exception as exc:  # torch.load raises many types for a damaged file
             raise ModelError(f"{path} is not a district classifier: {str(exc).splitlines()[0]}") from exc
         head.eval()
-        return cls(head, meta)
+        return cls(head, meta, tuned or None)
 
     def backbone(self) -> Backbone:
-        b = load_backbone(self.meta["backbone"]["backbone"], self.meta["backbone"]["weights"]
-                          if not self.meta["backbone"]["weights"].startswith("file:") else "auto")
-        check_compatible(self.meta["backbone"], b)
+        """The backbone the model was trained on (with its fine-tuned block, if any)."""
+        rec = self.meta["backbone"]
+        base = rec["weights"].split("+")[0]
+        b = load_backbone(rec["backbone"], base if not base.startswith("file:") else "auto")
+        if self.tuned:
+            b = with_tuned(b, self.tuned)
+        check_compatible(rec, b)
         return b
 
     @torch.no_grad()
@@ -134,6 +162,134 @@ class DistrictClassifier:
         b = backbone or self.backbone()
         f = b.features(images, self.meta["tap"]).mean(dim=(2, 3)).numpy()
         return self.predict_features(f)
+
+
+def with_tuned(backbone: Backbone, tuned: dict[str, torch.Tensor]) -> Backbone:
+    """A copy of ``backbone`` with some tensors replaced; its weights tag names them by digest."""
+    module = copy.deepcopy(backbone.module)
+    missing = set(tuned) - set(module.state_dict())
+    if missing:
+        raise ModelError(f"fine-tuned tensors {sorted(missing)[:2]} do not fit {backbone.name}")
+    module.load_state_dict(tuned, strict=False)
+    module.eval()
+    tag = f"{backbone.weights}+tuned:{tensor_digest(tuned)[:12]}"
+    return dataclasses.replace(backbone, weights=tag, module=module)
+
+
+#: Where VGG16's last conv block starts (features index) for fine-tuning: block5_conv1 after block4_pool.
+VGG16_LAST_BLOCK = 24
+
+
+def train_classifier(backbone: Backbone, train: str | Path | Sequence[str | Path], val=None, *, tap: str | None = None,
+                     views: int = 1, epochs: int = 300, lr: float = 1e-2, seed: int = 0, fine_tune: bool = False,
+                     tune_epochs: int = 6, progress=None) -> tuple[DistrictClassifier, dict]:
+    """Train a district classifier on a patch file (reference rendering), validated on ``val``.
+
+    Without ``val``, the file's validation split is used when it has one. The frozen
+    backbone's pooled features are cached per augmented view, so training takes seconds.
+    ``fine_tune`` then retrains VGG16's last conv block together with the head (Adam,
+    mini-batches over cached block4_pool maps), the paper's proposed future work.
+    """
+    import h5py
+
+    files = [Path(train)] if isinstance(train, (str, Path)) else [Path(t) for t in train]
+    tap = tap or backbone.default_tap
+    has_split, windows = False, set()
+    for f in files:
+        with h5py.File(f) as h5:
+            has_split |= bool((h5["split"][:] == 1).any())
+            windows.add(int(h5.attrs["window_px"]))
+    if len(windows) > 1:
+        raise ModelError(f"training files have different window sizes {sorted(windows)}: one model per window size")
+    window = windows.pop()
+    train = files[0] if len(files) == 1 else files
+    split = "train" if has_split and val is None else None
+    xs, ys = [], []
+    for v in range(views + 1):
+        x, y, classes = pooled_features(backbone, train, tap, split=split, view=v, seed=seed,
+                                        progress=progress and (lambda d, t, v=v: progress(f"features (view {v})", d, t)))
+        xs.append(x)
+        ys.append(y)
+    xv = yv = None
+    if val is not None or has_split:
+        xv, yv, vclasses = pooled_features(backbone, val or train, tap, split=None if val else "val",
+                                           progress=progress and (lambda d, t: progress("validation features", d, t)))
+        yv = np.array([classes.index(c) for c in vclasses])[yv]
+    head, hist = train_head(np.vstack(xs), np.concatenate(ys), classes, epochs=epochs, lr=lr, seed=seed,
+                            x_val=xv, y_val=yv)
+    meta = {"classes": classes, "backbone": backbone.describe(), "tap": tap, "channels": int(xs[0].shape[1]),
+            "window_px": window, "input_px": 224, "views": views, "epochs": epochs, "lr": lr, "seed": seed,
+            "train_patches": [str(f) for f in files], "train_accuracy": hist["train_accuracy"],
+            "val_accuracy": hist.get("val_accuracy"), "fine_tuned": None}
+    clf = DistrictClassifier(head, meta)
+    if fine_tune:
+        clf, tune_hist = _fine_tune(backbone, clf, train, val, split, views, seed, tune_epochs, progress)
+        hist.update(tune_hist)
+        clf.meta.update({"fine_tuned": "block5", "tune_epochs": tune_epochs, **tune_hist})
+    return clf, hist
+
+
+def _fine_tune(backbone, clf, train, val, split, views, seed, epochs, progress):
+    if backbone.name != "vgg16" or clf.meta["tap"] not in ("block5_pool", "layer18"):
+        raise ModelError("--fine-tune retrains VGG16's last conv block: use --backbone vgg16 with the block5_pool tap")
+
+    def maps(path, sp, v=0):
+        return backbone_features(backbone, path, "block4_pool", split=sp, view=v, seed=seed, pooled=False,
+                                 progress=progress and (lambda d, t: progress(f"block4 maps (view {v})", d, t)))
+
+    xs, ys = zip(*[maps(train, split, v)[:2] for v in range(views + 1)])
+    x, y = torch.from_numpy(np.concatenate(xs)), torch.from_numpy(np.concatenate(ys))
+    tail = copy.deepcopy(nn.Sequential(*backbone.module.features[VGG16_LAST_BLOCK:]))
+    for p in tail.parameters():
+        p.requires_grad_(True)
+    head = copy.deepcopy(clf.head)
+    opt = torch.optim.Adam([{"params": tail.parameters(), "lr": 1e-5},
+                            {"params": [head.fc.weight, head.fc.bias], "lr": 1e-3}])
+    loss_fn = nn.CrossEntropyLoss()
+    g = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    tail.train()
+    losses = []
+    for ep in range(epochs):
+        order = torch.randperm(len(x), generator=g)
+        total = 0.0
+        for i in range(0, len(x), 32):
+            idx = order[i:i + 32]
+            opt.zero_grad()
+            loss = loss_fn(head(tail(x[idx].float()).mean(dim=(2, 3))), y[idx])
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(idx)
+        losses.append(total / len(x))
+        if progress:
+            progress("fine-tuning (epochs)", ep + 1, epochs)
+    tail.eval()
+    head.eval()
+    tuned = {f"features.{VGG16_LAST_BLOCK + int(k.split('.')[0])}.{k.split('.', 1)[1]}": v.detach().clone()
+             for k, v in tail.state_dict().items()}
+    out = DistrictClassifier(head, dict(clf.meta), tuned)
+    out.meta["backbone"] = with_tuned(backbone, tuned).describe()
+    hist = {"tune_loss": losses}
+    if val is not None or split == "train":
+        xv, yv, vclasses = maps(val or train, None if val else "val")
+        yv = np.array([clf.classes.index(c) for c in vclasses])[yv]
+        with torch.no_grad():
+            pv = head(tail(torch.from_numpy(xv).float()).mean(dim=(2, 3))).argmax(1).numpy()
+        hist["tuned_val_accuracy"] = float((pv == yv).mean())
+    return out, hist
+
+
+def evaluate_classifier(clf: DistrictClassifier, patches: str | Path | Sequence[str | Path], backbone: Backbone | None = None,
+                        progress=None) -> dict:
+    """:func:`metrics` of a classifier on a patch file (districts matched by name)."""
+    b = backbone or clf.backbone()
+    x, y, classes = pooled_features(b, patches, clf.meta["tap"],
+                                    progress=progress and (lambda d, t: progress("features", d, t)))
+    unknown = set(classes) - set(clf.classes)
+    if unknown:
+        raise ModelError(f"test districts {sorted(unknown)} are unknown to the model (it knows {clf.classes})")
+    y = np.array([clf.classes.index(c) for c in classes])[y]
+    return metrics(y, clf.predict_features(x).argmax(1), clf.classes)
 
 
 def train_head(x: np.ndarray, y: np.ndarray, classes: list[str], *, epochs: int = 300, lr: float = 1e-2,

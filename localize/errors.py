@@ -17,3 +17,11 @@ class PreprocessingMismatch(LocalizeError, ValueError):
 
 class ModelError(LocalizeError, ValueError):
     """A model file that is missing, corrupt, or not a district classifier."""
+
+
+class StoreError(LocalizeError, OSError):
+    """A feature store that is missing, corrupt, truncated, or not a feature store."""
+
+
+class QueryError(LocalizeError, ValueError):
+    """A query image that cannot be localized as given (unreadable, too small, no scale)."""
