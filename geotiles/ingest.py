@@ -391,10 +391,17 @@ def resample_map(src: str | Path, dst: str | Path, m_per_px: float, *, overwrite
         width, height = max(1, round(ds.width / factor)), max(1, round(ds.height / factor))
         transform = ds.transform * Affine.scale(ds.width / width, ds.height / height)
         tmp = temp_path(out, ".tif")
+        fx, fy = ds.width / width, ds.height / height
         try:
-            with WarpedVRT(ds, crs=ds.crs, transform=transform, width=width, height=height,
-                           resampling=Resampling.average) as vrt:
-                _copy_blocks(vrt, tmp, _tiff_profile(width, height, ds.crs, transform, compress))
+            with rasterio.open(tmp, "w", **_tiff_profile(width, height, ds.crs, transform, compress)) as dst:
+                for _, w in dst.block_windows(1):
+                    src = Window(w.col_off * fx, w.row_off * fy, w.width * fx, w.height * fy)
+                    shape = (int(w.height), int(w.width))
+                    dst.write(ds.read((1, 2, 3), window=src, out_shape=(3, *shape), boundless=True,
+                                      resampling=Resampling.average), window=w)
+                    # a pixel is valid only where all of its source pixels are
+                    m = ds.read_masks(1, window=src, out_shape=shape, boundless=True, resampling=Resampling.min)
+                    dst.write_mask(m, window=w)
             os.replace(tmp, out)
         finally:
             tmp.unlink(missing_ok=True)

@@ -62,10 +62,10 @@ class CompactCodec:
         return int(self.proj.shape[1])
 
     @classmethod
-    def fit(cls, maps: np.ndarray, grid: int = 7, cell_dims: int = 32, dims: int = 256, shrink: float = 0.2,
+    def fit(cls, pooled: np.ndarray, cell_dims: int = 32, dims: int = 256, shrink: float = 0.2,
             seed: int = 0) -> CompactCodec:
-        """Learn the projections from sample window maps (N, C, n, n)."""
-        pooled = pool_grid(maps, grid)
+        """Learn the projections from sample window maps already pooled by :func:`pool_grid` (N, C, g, g)."""
+        grid = pooled.shape[-1]
         cells = pooled.transpose(0, 2, 3, 1).reshape(-1, pooled.shape[1])
         rng = np.random.default_rng(seed)
         if len(cells) > 200_000:

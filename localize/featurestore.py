@@ -31,7 +31,7 @@ from affine import Affine
 from pyproj import Transformer
 
 from .backbones import Backbone, check_compatible
-from .descriptors import DESCRIPTORS, CompactCodec, flat
+from .descriptors import DESCRIPTORS, CompactCodec, flat, pool_grid
 from .errors import PreprocessingMismatch, StoreError
 from .features import TAP_STRIDE, Grid, cell_validity, dense_features, patch_features
 
@@ -114,8 +114,11 @@ def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, *,
         rng = np.random.default_rng(0)
         if descriptor == "compact":
             sample = np.sort(rng.choice(len(cells), min(len(cells), 2000), replace=False))
-            codec = CompactCodec.fit(window_maps(sample).astype(np.float32), grid=grid, cell_dims=cell_dims,
-                                     dims=dims)
+            # pooled batch by batch: 2,000 whole block4 windows would be 800 MB
+            pooled = np.concatenate([pool_grid(window_maps(sample[i:i + batch]), grid)
+                                     for i in range(0, len(sample), batch)])
+            codec = CompactCodec.fit(pooled, cell_dims=cell_dims, dims=dims)
+            del pooled
         ul = cells.astype(np.float64) * g.cell_map_px
         cx, cy = ds.transform @ (ul[:, 1] + window / 2, ul[:, 0] + window / 2)
         lon, lat = Transformer.from_crs(ds.crs, "EPSG:4326", always_xy=True).transform(cx, cy)

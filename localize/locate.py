@@ -22,7 +22,7 @@ from .backbones import Backbone
 from .errors import QueryError, StoreError
 from .featurestore import FeatureStore
 from .geo import footprint, to_lonlat
-from .refine import REFINE_STRIDE, query_map, refine
+from .refine import REFINE_STRIDE, REFINE_TAP, query_map, refine
 
 #: The fine registration runs at this multiple of the store's network scale.
 FINE = 2
@@ -110,6 +110,8 @@ class Locator:
                  refine: bool = False, unsure: float = 0.6, margin_px: float | None = None) -> None:
         if not stores:
             raise StoreError("no feature store given")
+        if refine and REFINE_TAP not in backbone.taps:
+            raise QueryError(f"refinement correlates VGG16 {REFINE_TAP} maps: use --backbone vgg16 stores")
         for s in stores:
             s.check_backbone(backbone)
         self.stores = {s.district: s for s in stores}

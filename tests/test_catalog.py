@@ -93,8 +93,9 @@ def test_build_patch_stage(tmp_path):
     root = tmp_path / "c"
     DistrictCatalog.init(root, "synthetic7", size_px=512)
     rep = build(root, districts=["nasr-city"], jobs=2)
+    # the catalog-wide stages (classifier, retrieval) wait until every district has its inputs
     assert sorted(rep.built) == ["nasr-city/query-map", "nasr-city/query-patches", "nasr-city/reference-map",
-                                 "nasr-city/reference-patches"]
+                                 "nasr-city/reference-patches", "nasr-city/store-block4_pool"]
     import h5py
 
     art = DistrictCatalog.open(root).district("nasr-city").artefacts["query-patches"]

@@ -1,0 +1,177 @@
+"""Benchmark: feature stores and retrieval, in one run, on one synthetic district map.
+
+- dense vs per-patch store build time on the same map (per-patch timed on a random sample
+  of windows and scaled to all of them: the full per-patch build is the slow path being
+  measured), and how close dense window features are to per-patch ones;
+- bytes per patch and retrieval error, compact vs the paper's flat descriptors;
+- query latency: backbone plus search, heading known;
+- search alone over 100,000 descriptors: exact (numpy) against FAISS IVF;
+- peak RSS. ``--full`` instead indexes all seven districts at the paper's Table 1 sizes
+  and reports the peak RSS of the whole run.
+
+Run: .venv/bin/python benchmarks/retrieval.py [--size 2048] [--full]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import rasterio
+
+
+def rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def district_maps(out: Path, size: int | None, slugs: list[str] | None = None,
+                  roles=("reference", "query")) -> dict[str, dict[str, Path]]:
+    from geotiles import fetch
+    from geotiles.synthetic import city_districts
+
+    suffix = "@full" if size is None else f"@{size}"
+    maps: dict[str, dict[str, Path]] = {}
+    for d in city_districts("synthetic7", size):
+        if slugs and d.slug not in slugs:
+            continue
+        for role in roles:
+            p = out / f"{d.slug}-{role}.tif"
+            fetch(f"synthetic:synthetic7/{role}{suffix}", p, bbox=d.bbox, zoom=17, crop=True, quiet=True,
+                  max_tiles=10_000)
+            maps.setdefault(d.slug, {})[role] = p
+    return maps
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=2048, help="District edge, px.")
+    ap.add_argument("--patch-sample", type=int, default=40, help="Windows timed in per-patch mode.")
+    ap.add_argument("--queries", type=int, default=20)
+    ap.add_argument("--full", action="store_true", help="Index all seven districts at Table 1 sizes.")
+    a = ap.parse_args()
+
+    from localize.backbones import load_backbone
+    from localize.evaluation import evaluate_retrieval
+    from localize.featurestore import FeatureStore, build_store
+    from localize.features import Grid, dense_features, patch_features
+    from localize.locate import Locator, to_network
+
+    b = load_backbone("vgg16")
+    tmp = Path(tempfile.mkdtemp(prefix="dus-bench-"))
+    out: dict = {"backbone": b.describe()}
+    if a.full:
+        t = time.perf_counter()
+        maps = district_maps(tmp, None, roles=("reference",))
+        out["fetch_s"] = round(time.perf_counter() - t, 1)
+        out["districts"] = {}
+        for slug, m in maps.items():
+            t = time.perf_counter()
+            s = build_store(m["reference"], tmp / f"{slug}.h5", b, district=slug)
+            with rasterio.open(m["reference"]) as ds:
+                shape = [ds.width, ds.height]
+            out["districts"][slug] = {"map_px": shape, "windows": s.patches, "seconds": round(time.perf_counter() - t, 1),
+                                      "store_mb": round(s.path.stat().st_size / 2 ** 20, 1), "rss_mb_so_far": round(rss_mb())}
+        out["peak_rss_mb"] = round(rss_mb())
+        print(json.dumps(out, indent=2))
+        return
+
+    maps = district_maps(tmp, a.size, ["heliopolis"])["heliopolis"]
+    ref, qry = maps["reference"], maps["query"]
+    t = time.perf_counter()
+    dense = build_store(ref, tmp / "dense.h5", b, district="heliopolis")
+    t_dense = time.perf_counter() - t
+    g = Grid(500, 224, 16)
+    with FeatureStore(dense.path) as st, rasterio.open(ref) as ds:
+        rng = np.random.default_rng(0)
+        pick = rng.choice(len(st), min(a.patch_sample, len(st)), replace=False)
+        t = time.perf_counter()
+        per = patch_features(b, ds, g, "block4_pool", st.cells[pick]).astype(np.float32)
+        t_patch_each = (time.perf_counter() - t) / len(pick)
+        fmap = dense_features(b, ds, g, "block4_pool")
+        n = g.window_cells
+        cos = [float(np.dot(fmap[:, r:r + n, c:c + n].astype(np.float32).ravel(), p.ravel())
+                     / np.linalg.norm(fmap[:, r:r + n, c:c + n].astype(np.float32)) / np.linalg.norm(p))
+               for (r, c), p in zip(st.cells[pick], per)]
+    out["store_build"] = {"map_px": a.size, "windows": dense.patches, "stride_px": round(dense.stride_px, 1),
+                          "dense_s": round(t_dense, 1), "patch_s_per_window": round(t_patch_each, 3),
+                          "patch_s_all_windows_scaled": round(t_patch_each * dense.patches, 1),
+                          "dense_speedup": round(t_patch_each * dense.patches / t_dense, 1),
+                          "dense_vs_patch_feature_cosine_mean": round(float(np.mean(cos)), 3),
+                          "dense_vs_patch_feature_cosine_min": round(float(np.min(cos)), 3)}
+
+    # per-patch store on a coarser stride, to compare retrieval from the two kinds of features
+    patch_store = build_store(ref, tmp / "patch.h5", b, district="heliopolis", mode="patch", stride=200)
+    dense200 = build_store(ref, tmp / "dense200.h5", b, district="heliopolis", stride=200)
+    flat = build_store(ref, tmp / "flat.h5", b, district="heliopolis", descriptor="flat")
+    ev = {}
+    for name, path in (("compact_dense", dense.path), ("flat_dense", flat.path), ("compact_dense_stride200", dense200.path),
+                       ("compact_patch_stride200", patch_store.path)):
+        r = evaluate_retrieval([(path, qry)], b, per_district=a.queries, refine=False)["results"]
+        ev[name] = {"mean_m": round(r["all"]["retrieval"]["mean_m"], 1), "median_m": round(r["all"]["retrieval"]["median_m"], 1),
+                    "bytes_per_patch": r["districts"]["heliopolis"]["store_bytes_per_patch"]}
+    ev["bytes_ratio_paper_vs_compact"] = round(100_352 * 4 / ev["compact_dense"]["bytes_per_patch"], 1)
+    r = evaluate_retrieval([(dense.path, qry)], b, per_district=a.queries, refine=True)["results"]
+    ev["compact_dense_refined"] = {"mean_m": round(r["all"]["refined"]["mean_m"], 1),
+                                   "median_m": round(r["all"]["refined"]["median_m"], 1),
+                                   "seconds_per_query": round(r["seconds_per_query"], 2)}
+    out["retrieval"] = ev
+
+    with FeatureStore(dense.path) as st, Locator([st], b) as loc, rasterio.open(qry) as ds:
+        img = ds.read((1, 2, 3), window=((100, 600), (100, 600))).transpose(1, 2, 0)
+        gsd = float(st.meta["ground_m_per_px"])
+        loc.locate(img, gsd, 0.0)
+        ts, tb = [], []
+        for _ in range(10):
+            t = time.perf_counter()
+            x = to_network(img, gsd, st, 0.0)
+            f = b.features(__import__("torch").from_numpy(x.transpose(2, 0, 1).copy())[None], "block4_pool").numpy()
+            tb.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            st.search(st.encode(f), 5)
+            ts.append(time.perf_counter() - t)
+        out["query_latency_ms"] = {"backbone": round(1000 * float(np.median(tb)), 1),
+                                   "encode_and_search": round(1000 * float(np.median(ts)), 2),
+                                   "total": round(1000 * float(np.median(tb) + np.median(ts)), 1)}
+        # 100,000 descriptors: the store's, repeated with noise
+        base = st.descriptors
+    rng = np.random.default_rng(1)
+    big = np.tile(base, (-(-100_000 // len(base)), 1))[:100_000]
+    big = big + rng.normal(0, 0.02, big.shape).astype(np.float32)
+    big /= np.linalg.norm(big, axis=1, keepdims=True)
+    q = big[rng.choice(len(big), 50, replace=False)] + rng.normal(0, 0.01, (50, big.shape[1])).astype(np.float32)
+    t_exact, hits = [], []
+    for v in q:
+        t = time.perf_counter()
+        s = big @ v
+        i = np.argpartition(-s, 5)[:5]
+        i = i[np.argsort(-s[i])]
+        t_exact.append(time.perf_counter() - t)
+        hits.append(i[0])
+    import faiss
+
+    from localize.featurestore import _faiss_bytes
+
+    t = time.perf_counter()
+    index = faiss.deserialize_index(_faiss_bytes(big, "ivf", True))
+    t_train = time.perf_counter() - t
+    index.nprobe = 16
+    t_faiss, agree = [], 0
+    for v, h in zip(q, hits):
+        t = time.perf_counter()
+        _, i = index.search(v[None], 5)
+        t_faiss.append(time.perf_counter() - t)
+        agree += int(i[0, 0] == h)
+    out["search_100k"] = {"dims": int(big.shape[1]), "exact_ms": round(1000 * float(np.median(t_exact)), 2),
+                          "faiss_ivf_ms": round(1000 * float(np.median(t_faiss)), 3),
+                          "faiss_top1_agreement": agree / len(q), "faiss_build_s": round(t_train, 1)}
+    out["peak_rss_mb"] = round(rss_mb())
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,72 @@
+"""Real imagery (../shared/data; skipped without it): OpenAerialMap towns, and the NAIP 2010/2020 pair."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+from test_fetch_oam import pyramid_bbox
+
+from geotiles import fetch
+from geotiles.downloader import DownloadOptions
+from geotiles.ingest import resample_map
+from geotiles.patches import ground_m_per_px, open_map, write_patches
+from geotiles.server import directory_source
+from localize.backbones import load_backbone
+from localize.classifier import train_classifier
+
+TOWNS = ["zanzibar", "kampala", "kathmandu", "virac", "nairobi"]
+
+
+@pytest.fixture(scope="module")
+def town_maps(tmp_path_factory):
+    from conftest import SHARED
+
+    if not (SHARED / "oam").is_dir():
+        pytest.skip("../shared/data/oam is absent")
+    from geotiles.server import TileServer
+
+    out = tmp_path_factory.mktemp("oam")
+    maps = {1.2: [], 0.6: []}
+    for t in TOWNS:
+        with TileServer(directory_source(SHARED / "oam" / t)) as srv:
+            bbox, _ = pyramid_bbox(SHARED / "oam" / t, 19)
+            fetch(srv.template(ext="png"), out / f"{t}.tif", bbox=bbox, zoom=19, crop=True, quiet=True,
+                  options=DownloadOptions(cache_dir=out / "cache"))
+        for m in maps:
+            maps[m].append(resample_map(out / f"{t}.tif", out / f"{t}-{m}.tif", m))
+    return maps
+
+
+@pytest.mark.parametrize("m_per_px", [1.2, 0.6])
+def test_town_classification_with_spatial_split(town_maps, tmp_path, m_per_px):
+    for p in town_maps[m_per_px]:
+        with open_map(p) as ds:
+            assert ground_m_per_px(ds) == pytest.approx(m_per_px, rel=0.01)
+            assert (ds.read_masks(1) == 0).any()  # the gap between the tile blocks stays masked
+    # 48 m windows; validation is a band of each town's rows, 40 m away from the training rows
+    s = write_patches(town_maps[m_per_px], tmp_path / "p.h5", window_m=48, balance=60, split=0.3,
+                      split_gap=int(40 / m_per_px), resize=224, names=TOWNS)
+    with h5py.File(s.path) as h5:
+        assert (h5["split"][:] == 1).sum() >= 30
+    clf, hist = train_classifier(load_backbone("efficientnet-lite0"), s.path, views=2)
+    # measured here: 58% at 1.2 m/px, 67% at 0.6 m/px (chance 20%); the areas are small
+    assert hist["val_accuracy"] >= 0.4, hist["val_accuracy"]
+
+
+@pytest.mark.slow
+def test_naip_cross_date_retrieval(shared_data, tmp_path):
+    from localize.evaluation import evaluate_retrieval
+    from localize.featurestore import build_store
+
+    naip = shared_data / "naip"
+    b = load_backbone("vgg16", "packaged")
+    # 500 m windows (100 px at 5 m), 2010 as the reference, 2020 as the query
+    s = build_store(naip / "m_4709963_se_14_1_20100629.tif", tmp_path / "naip.h5", b, window=100, stride=14,
+                    district="naip")
+    r = evaluate_retrieval([(s.path, naip / "m_4709963_se_14_1_20200831.tif")], b, per_district=8,
+                           refine=True)["results"]["all"]
+    # measured here (20 queries, stride 7 px): retrieval median 16.8 m, refined median 3.1 m
+    assert r["retrieval"]["median_m"] <= 50, r
+    assert r["refined"]["median_m"] <= 10, r
+    assert np.isfinite(r["refined"]["mean_m"])
