@@ -41,10 +41,20 @@ def district_maps(out: Path, size: int | None, slugs: list[str] | None = None,
             continue
         for role in roles:
             p = out / f"{d.slug}-{role}.tif"
+            maps.setdefault(d.slug, {})[role] = p
+            if p.is_file():
+                continue
             fetch(f"synthetic:synthetic7/{role}{suffix}", p, bbox=d.bbox, zoom=17, crop=True, quiet=True,
                   max_tiles=10_000)
-            maps.setdefault(d.slug, {})[role] = p
     return maps
+
+
+def fetch_missing(work: Path) -> None:
+    """The seven districts at Table 1 sizes (reference rendering), unless already in ``work``."""
+    from geotiles.synthetic import city_districts
+
+    if len(list(work.glob("*-reference.tif"))) < len(city_districts("synthetic7", None)):
+        district_maps(work, None, roles=("reference",))
 
 
 def main() -> None:
@@ -53,25 +63,37 @@ def main() -> None:
     ap.add_argument("--patch-sample", type=int, default=40, help="Windows timed in per-patch mode.")
     ap.add_argument("--queries", type=int, default=20)
     ap.add_argument("--full", action="store_true", help="Index all seven districts at Table 1 sizes.")
+    ap.add_argument("--workdir", default=None, help="With --full: keep (and reuse) the rendered maps here.")
     a = ap.parse_args()
 
     from localize.backbones import load_backbone
     from localize.evaluation import evaluate_retrieval
-    from localize.featurestore import FeatureStore, build_store
     from localize.features import Grid, dense_features, patch_features
+    from localize.featurestore import FeatureStore, build_store
     from localize.locate import Locator, to_network
 
     b = load_backbone("vgg16")
     tmp = Path(tempfile.mkdtemp(prefix="dus-bench-"))
     out: dict = {"backbone": b.describe()}
     if a.full:
+        import multiprocessing as mp
+
+        work = Path(a.workdir) if a.workdir else tmp
+        work.mkdir(parents=True, exist_ok=True)
         t = time.perf_counter()
-        maps = district_maps(tmp, None, roles=("reference",))
+        # rendering the city is not indexing: it runs in its own process, so this one's peak RSS
+        # is the indexing's alone
+        child = mp.get_context("spawn").Process(target=fetch_missing, args=(work,))
+        child.start()
+        child.join()
         out["fetch_s"] = round(time.perf_counter() - t, 1)
         out["districts"] = {}
-        for slug, m in maps.items():
+        out["rss_mb_before_indexing"] = round(rss_mb())
+        for path in sorted(work.glob("*-reference.tif")):
+            slug = path.name[: -len("-reference.tif")]
             t = time.perf_counter()
-            s = build_store(m["reference"], tmp / f"{slug}.h5", b, district=slug)
+            s = build_store(path, work / f"{slug}.h5", b, district=slug, overwrite=True)
+            m = {"reference": path}
             with rasterio.open(m["reference"]) as ds:
                 shape = [ds.width, ds.height]
             out["districts"][slug] = {"map_px": shape, "windows": s.patches, "seconds": round(time.perf_counter() - t, 1),
@@ -104,14 +126,23 @@ def main() -> None:
                           "dense_vs_patch_feature_cosine_mean": round(float(np.mean(cos)), 3),
                           "dense_vs_patch_feature_cosine_min": round(float(np.min(cos)), 3)}
 
-    # per-patch store on a coarser stride, to compare retrieval from the two kinds of features
-    patch_store = build_store(ref, tmp / "patch.h5", b, district="heliopolis", mode="patch", stride=200)
-    dense200 = build_store(ref, tmp / "dense200.h5", b, district="heliopolis", stride=200)
+    # a whole per-patch store, and a dense one, of a smaller district (the per-patch build is slow)
+    small = district_maps(tmp, 1024, ["heliopolis"])["heliopolis"]
+    t = time.perf_counter()
+    patch_store = build_store(small["reference"], tmp / "patch-small.h5", b, district="heliopolis", mode="patch")
+    t_patch_small = time.perf_counter() - t
+    t = time.perf_counter()
+    dense_small = build_store(small["reference"], tmp / "dense-small.h5", b, district="heliopolis")
+    t_dense_small = time.perf_counter() - t
+    out["store_build"]["map_1024px"] = {"windows": dense_small.patches, "dense_s": round(t_dense_small, 1),
+                                        "patch_s": round(t_patch_small, 1),
+                                        "dense_speedup": round(t_patch_small / t_dense_small, 1)}
     flat = build_store(ref, tmp / "flat.h5", b, district="heliopolis", descriptor="flat")
     ev = {}
-    for name, path in (("compact_dense", dense.path), ("flat_dense", flat.path), ("compact_dense_stride200", dense200.path),
-                       ("compact_patch_stride200", patch_store.path)):
-        r = evaluate_retrieval([(path, qry)], b, per_district=a.queries, refine=False)["results"]
+    for name, path, q in (("compact_dense", dense.path, qry), ("flat_dense", flat.path, qry),
+                          ("compact_dense_1024px", dense_small.path, small["query"]),
+                          ("compact_patch_1024px", patch_store.path, small["query"])):
+        r = evaluate_retrieval([(path, q)], b, per_district=a.queries, refine=False)["results"]
         ev[name] = {"mean_m": round(r["all"]["retrieval"]["mean_m"], 1), "median_m": round(r["all"]["retrieval"]["median_m"], 1),
                     "bytes_per_patch": r["districts"]["heliopolis"]["store_bytes_per_patch"]}
     ev["bytes_ratio_paper_vs_compact"] = round(100_352 * 4 / ev["compact_dense"]["bytes_per_patch"], 1)

@@ -18,6 +18,7 @@ import mercantile
 import numpy as np
 import rasterio
 import rasterio.shutil
+import shapely
 from affine import Affine
 from pyproj import Transformer
 from rasterio.crs import CRS
@@ -26,7 +27,6 @@ from rasterio.features import geometry_mask
 from rasterio.vrt import WarpedVRT
 from rasterio.windows import Window
 from shapely.geometry.base import BaseGeometry
-import shapely
 from tqdm import tqdm
 
 from .areas import bbox_of, read_geojson_area

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import click
+
 from geotiles import cli as geotiles_cli
 
 from .errors import LocalizeError
@@ -157,7 +158,8 @@ def _read_query(path: Path, gsd: float | None, altitude: float | None, fov: floa
                     from .geo import to_lonlat
 
                     lon, lat = to_lonlat(ds.crs, *(ds.transform @ (ds.width / 2, ds.height / 2)))
-                    truth = (float(lon), float(lat))
+                    truth = {"lon": float(lon), "lat": float(lat), "crs": ds.crs, "transform": ds.transform,
+                             "shape": (ds.height, ds.width)}
                     gsd = gsd or ground_m_per_px(ds)
         except rasterio.errors.RasterioIOError as exc:
             raise QueryError(f"cannot read {path}: {str(exc).splitlines()[0]}") from exc
@@ -171,6 +173,19 @@ def _read_query(path: Path, gsd: float | None, altitude: float | None, fov: floa
     if gsd is None:
         raise QueryError(f"{path}: give --gsd M, or --altitude M with --fov DEG (the image is not georeferenced)")
     return img, gsd, truth
+
+
+def _upper_left_error(loc, best, truth: dict, gsd: float) -> float:
+    """The paper's error: metres between the true and the predicted upper-left corner of the window
+    (the query's centre window of the store's size, north-up georeferenced images)."""
+    from .geo import geodesic_m, to_lonlat
+
+    st = loc.stores[best.district]
+    crop = st.grid.window_px * float(st.meta["ground_m_per_px"]) / gsd  # query px
+    h, w = truth["shape"]
+    tl = to_lonlat(truth["crs"], *(truth["transform"] @ ((w - crop) / 2, (h - crop) / 2)))
+    pl = to_lonlat(st.meta["crs"], *(st.transform @ (best.col, best.row)))
+    return float(geodesic_m(tl[0], tl[1], pl[0], pl[1]))
 
 
 @click.command("locate")
@@ -216,8 +231,9 @@ def locate_cmd(stores, model_path, images, gsd, altitude, fov, heading, top_k, r
             best = loc.locate(img, g, heading)[0]
             props = {"image": str(p), **best.to_dict(), "gsd_m": g}
             if truth:
-                props.update(true_lon=truth[0], true_lat=truth[1],
-                             error_m=float(geodesic_m(truth[0], truth[1], best.lon, best.lat)))
+                props.update(true_lon=truth["lon"], true_lat=truth["lat"],
+                             error_m=float(geodesic_m(truth["lon"], truth["lat"], best.lon, best.lat)),
+                             upper_left_error_m=_upper_left_error(loc, best, truth, g))
             feats.append({"type": "Feature", "geometry": {"type": "Point", "coordinates": [best.lon, best.lat]},
                           "properties": props})
             if footprint:

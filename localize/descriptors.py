@@ -31,6 +31,17 @@ def pool_grid(maps: np.ndarray, grid: int) -> np.ndarray:
     return maps.reshape(*maps.shape[:2], grid, k, grid, k).mean(axis=(3, 5), dtype=np.float32)
 
 
+def box_pool(fmap: np.ndarray, k: int) -> np.ndarray:
+    """Mean over every k x k block of cells of a map (C, H, W), at every cell (C, H - k + 1, W - k + 1), float32:
+    a window's grid-pooled map is then a strided slice of it, with no per-window pooling."""
+    h, w = fmap.shape[1] - k + 1, fmap.shape[2] - k + 1
+    out = np.zeros((fmap.shape[0], h, w), np.float32)
+    for a in range(k):
+        for b in range(k):
+            out += fmap[:, a:a + h, b:b + w]
+    return out / (k * k)
+
+
 def _l2(x: np.ndarray) -> np.ndarray:
     return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
 
@@ -38,8 +49,9 @@ def _l2(x: np.ndarray) -> np.ndarray:
 def _pca(x: np.ndarray, dims: int, shrink: float) -> tuple[np.ndarray, np.ndarray]:
     """Mean and whitening projection (D, dims); eigenvalues are shrunk towards their mean
     by ``shrink`` so small, noisy directions are not blown up."""
-    mean = x.mean(0)
-    cov = np.cov((x - mean).T.astype(np.float64))
+    mean = x.mean(0, dtype=np.float64).astype(np.float32)
+    xc = x.astype(np.float32) - mean
+    cov = (xc.T @ xc).astype(np.float64) / max(1, len(x) - 1)
     vals, vecs = np.linalg.eigh(cov)
     order = np.argsort(vals)[::-1][:dims]
     vals, vecs = np.maximum(vals[order], 0), vecs[:, order]
@@ -68,8 +80,8 @@ class CompactCodec:
         grid = pooled.shape[-1]
         cells = pooled.transpose(0, 2, 3, 1).reshape(-1, pooled.shape[1])
         rng = np.random.default_rng(seed)
-        if len(cells) > 200_000:
-            cells = cells[rng.choice(len(cells), 200_000, replace=False)]
+        if len(cells) > 50_000:
+            cells = cells[rng.choice(len(cells), 50_000, replace=False)]
         cell_dims = min(cell_dims, cells.shape[1])
         cm, cp = _pca(cells, cell_dims, shrink)
         codec = cls(grid, cm, cp, np.zeros(0, np.float32), np.zeros((0, 0), np.float32))
@@ -85,7 +97,11 @@ class CompactCodec:
 
     def encode(self, maps: np.ndarray) -> np.ndarray:
         """Descriptors (N, dims) float16 of window maps (N, C, n, n)."""
-        z = self._stage1(pool_grid(maps, self.grid))
+        return self.encode_pooled(pool_grid(maps, self.grid))
+
+    def encode_pooled(self, pooled: np.ndarray) -> np.ndarray:
+        """Descriptors (N, dims) float16 of window maps already pooled to the grid (N, C, g, g)."""
+        z = self._stage1(pooled.astype(np.float32, copy=False))
         return _l2((z - self.mean) @ self.proj).astype(np.float16)
 
     def to_arrays(self) -> dict[str, np.ndarray]:

@@ -76,11 +76,12 @@ def evaluate_retrieval(pairs: Sequence[tuple[str | Path, str | Path]], backbone:
                 tlon, tlat = (float(v) for v in to_lonlat(crs, *(tr @ (c + g.window_px / 2, r + g.window_px / 2))))
                 ulon, ulat = (float(v) for v in to_lonlat(crs, *(tr @ (c, r))))
                 t0 = time.perf_counter()
-                best = loc.locate(img, gsd, heading_deg=0.0)[0]
+                cands = loc.locate(img, gsd, heading_deg=0.0)
                 times.append(time.perf_counter() - t0)
+                best, top = cands[0], max(cands, key=lambda c: c.score)  # refined winner, retrieval's own
                 district_ok.append(best.district == store.district)
                 # a wrong district is simply far away: the geodesic distance says how far
-                e_ret.append(float(geodesic_m(tlon, tlat, best.retrieved_lon, best.retrieved_lat)))
+                e_ret.append(float(geodesic_m(tlon, tlat, top.retrieved_lon, top.retrieved_lat)))
                 err = float(geodesic_m(tlon, tlat, best.lon, best.lat))
                 bs = loc.stores[best.district]
                 plon, plat = to_lonlat(bs.meta["crs"], *(bs.transform @ (best.col, best.row)))

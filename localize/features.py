@@ -57,9 +57,11 @@ def read_scaled(ds: rasterio.io.DatasetReader, row: float, col: float, height: f
     """RGB (3, h, w) uint8 and validity (h, w) bool of a map window (map pixels, may extend
     past the edges: outside is invalid), resampled to ``out_shape`` by area averaging."""
     w = Window(col, row, width, height)
-    rgb = ds.read((1, 2, 3), window=w, out_shape=(3, *out_shape), boundless=True, fill_value=0,
+    # boundless reads go through a VRT: much slower, so only where the window leaves the map
+    outside = col < 0 or row < 0 or col + width > ds.width or row + height > ds.height
+    rgb = ds.read((1, 2, 3), window=w, out_shape=(3, *out_shape), boundless=outside, fill_value=0,
                   resampling=Resampling.average)
-    valid = ds.read_masks(1, window=w, out_shape=out_shape, boundless=True, resampling=Resampling.nearest) > 0
+    valid = ds.read_masks(1, window=w, out_shape=out_shape, boundless=outside, resampling=Resampling.nearest) > 0
     return rgb, valid
 
 
@@ -74,7 +76,7 @@ def cell_validity(ds: rasterio.io.DatasetReader, grid: Grid) -> np.ndarray:
 
 
 def dense_features(backbone: Backbone, ds: rasterio.io.DatasetReader, grid: Grid, tap: str, *,
-                   block_cells: int = 24, halo_cells: int = 6,
+                   block_cells: int = 40, halo_cells: int = 4,
                    progress: Callable[[int, int], None] | None = None) -> np.ndarray:
     """The feature map (C, rows, cols) float16 of a whole district map.
 

@@ -31,9 +31,9 @@ from affine import Affine
 from pyproj import Transformer
 
 from .backbones import Backbone, check_compatible
-from .descriptors import DESCRIPTORS, CompactCodec, flat, pool_grid
+from .descriptors import DESCRIPTORS, CompactCodec, box_pool, flat, pool_grid
 from .errors import PreprocessingMismatch, StoreError
-from .features import TAP_STRIDE, Grid, cell_validity, dense_features, patch_features
+from .features import TAP_STRIDE, Grid, cell_validity, dense_features, patch_features, window_positions
 
 FORMAT = "dus-feature-store"
 VERSION = 1
@@ -91,8 +91,6 @@ def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, *,
     stride_cells = max(1, round(stride / g.cell_map_px))
     with open_map(map_path) as ds:
         valid = cell_validity(ds, g)
-        from .features import window_positions
-
         cells = window_positions(valid, g, stride_cells, max_masked)
         if not len(cells):
             raise StoreError(f"{map_path} holds no {window} px window with at most {max_masked:.0%} masked")
@@ -103,11 +101,25 @@ def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, *,
 
             def window_maps(idx: np.ndarray) -> np.ndarray:
                 return np.stack([fmap[:, r:r + n, c:c + n] for r, c in cells[idx]])
-        else:
-            fmap = None
 
+            if descriptor == "compact":
+                if n % grid:
+                    raise StoreError(f"a window of {n} cells does not pool to a {grid} x {grid} grid")
+                k = n // grid
+                boxed = box_pool(fmap, k)
+                steps = k * np.arange(grid)
+
+                def window_pooled(idx: np.ndarray) -> np.ndarray:
+                    r = cells[idx, 0][:, None, None] + steps[None, :, None]
+                    c = cells[idx, 1][:, None, None] + steps[None, None, :]
+                    return boxed[:, r, c].transpose(1, 0, 2, 3)  # (N, C, grid, grid)
+        else:
             def window_maps(idx: np.ndarray) -> np.ndarray:
                 return patch_features(backbone, ds, g, tap, cells[idx])
+
+        if mode != "dense" or descriptor != "compact":
+            def window_pooled(idx: np.ndarray) -> np.ndarray:
+                return pool_grid(window_maps(idx), grid)
 
         codec = None
         batch = 256 if mode == "dense" else 32
@@ -115,8 +127,7 @@ def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, *,
         if descriptor == "compact":
             sample = np.sort(rng.choice(len(cells), min(len(cells), 2000), replace=False))
             # pooled batch by batch: 2,000 whole block4 windows would be 800 MB
-            pooled = np.concatenate([pool_grid(window_maps(sample[i:i + batch]), grid)
-                                     for i in range(0, len(sample), batch)])
+            pooled = np.concatenate([window_pooled(sample[i:i + batch]) for i in range(0, len(sample), batch)])
             codec = CompactCodec.fit(pooled, cell_dims=cell_dims, dims=dims)
             del pooled
         ul = cells.astype(np.float64) * g.cell_map_px
@@ -137,8 +148,7 @@ def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, *,
                                          chunks=(min(len(cells), max(1, 2 ** 20 // dims_out)), dims_out))
                 for i in range(0, len(cells), batch):
                     idx = np.arange(i, min(i + batch, len(cells)))
-                    m = window_maps(idx)
-                    dset[idx[0]:idx[-1] + 1] = codec.encode(m.astype(np.float32)) if codec else flat(m)
+                    dset[idx[0]:idx[-1] + 1] = codec.encode_pooled(window_pooled(idx)) if codec else flat(window_maps(idx))
                     if progress:
                         progress("descriptors", idx[-1] + 1, len(cells))
                 h5["cells"] = cells.astype(np.int32)
@@ -155,7 +165,6 @@ def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, *,
             os.replace(tmp, out)
         finally:
             tmp.unlink(missing_ok=True)
-    del fmap
     return StoreSummary(out, len(cells), dims_out, dims_out * np.dtype(dt).itemsize, time.perf_counter() - t0,
                         stride_cells * g.cell_map_px)
 
@@ -211,6 +220,7 @@ class FeatureStore:
         self.backbone = json.loads(self.meta["backbone"])
         self.transform = Affine.from_gdal(*self.meta["transform"])
         self._faiss = None
+        self._sq: np.ndarray | None = None  # squared norms, for flat L2 search
         if raw is not None:
             import faiss
 
@@ -274,10 +284,18 @@ class FeatureStore:
             return i, (s if self.codec else -np.sqrt(np.maximum(s, 0)))
         if self.codec:
             s = q @ self.descriptors.T
+            i = np.argpartition(-s, k - 1, axis=1)[:, :k]
         else:
-            sq = (self.descriptors ** 2).sum(1)
-            s = -np.sqrt(np.maximum(sq[None] - 2 * q @ self.descriptors.T + (q ** 2).sum(1)[:, None], 0))
-        i = np.argpartition(-s, k - 1, axis=1)[:, :k]
+            # ranking by |d|^2 - 2 d.q loses precision on 100,352-value maps; it only shortlists,
+            # the shortlist is then measured exactly
+            if self._sq is None:
+                self._sq = np.einsum("ij,ij->i", self.descriptors, self.descriptors)
+            m = min(len(self), 4 * k)
+            short = np.argpartition(self._sq[None] - 2 * q @ self.descriptors.T, m - 1, axis=1)[:, :m]
+            s = np.full((len(q), len(self)), -np.inf, np.float32)
+            for r in range(len(q)):
+                s[r, short[r]] = -np.linalg.norm(self.descriptors[short[r]] - q[r], axis=1)
+            i = np.argpartition(-s, k - 1, axis=1)[:, :k]
         order = np.argsort(-np.take_along_axis(s, i, 1), axis=1)
         i = np.take_along_axis(i, order, 1)
         return i, np.take_along_axis(s, i, 1)

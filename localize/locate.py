@@ -17,6 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import rasterio
+import torch
 
 from .backbones import Backbone
 from .errors import QueryError, StoreError
@@ -24,8 +25,10 @@ from .featurestore import FeatureStore
 from .geo import footprint, to_lonlat
 from .refine import REFINE_STRIDE, REFINE_TAP, query_map, refine
 
-#: The fine registration runs at this multiple of the store's network scale.
+#: The fine registration runs at this multiple of the store's network scale, on this central
+#: share of the query.
 FINE = 2
+FINE_CENTRE = 0.6
 
 
 def gsd_from_camera(altitude_m: float, fov_deg: float, width_px: int) -> float:
@@ -190,29 +193,35 @@ class Locator:
     def _refine(self, store: FeatureStore, cands: list[Candidate], image: np.ndarray, gsd_m: float,
                 heading_deg: float | None) -> None:
         """Coarse registration of every candidate at the store's scale (its support ranks them),
-        then a fine one of the best at ``FINE`` times that scale, a few coarse cells around it."""
+        then a fine one of the best at ``FINE`` times that scale, two coarse cells around it,
+        with the central ``FINE_CENTRE`` of the query (a quarter of the cost of all of it)."""
         g = store.grid
-        margin = self.margin_px if self.margin_px is not None else max(float(store.meta["stride_px"]), 0.2 * g.window_px)
+        margin = self.margin_px if self.margin_px is not None else max(1.5 * float(store.meta["stride_px"]),
+                                                                       0.1 * g.window_px)
         ds = self._map(store)
-        views: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        qmaps: dict[tuple[float, bool], torch.Tensor] = {}
+        size = FINE * g.input_px
+        inner = int(FINE_CENTRE * size) // REFINE_STRIDE * REFINE_STRIDE
+        off = (size - inner) // 2  # network px of the fine query's crop inside the window
 
-        def view(hd: float, fine: bool) -> np.ndarray:
-            if hd not in views:
-                base = to_network(image, gsd_m, store, heading_deg)
-                big = to_network(image, gsd_m, store, heading_deg, size=FINE * g.input_px)
-                k = int(round(((hd - (heading_deg or 0.0)) % 360) / 90))
-                views[hd] = (np.rot90(base, -k), np.rot90(big, -k))
-            return views[hd][1 if fine else 0]
+        def qmap(hd: float, fine: bool) -> torch.Tensor:
+            if (hd, fine) not in qmaps:
+                x = to_network(image, gsd_m, store, heading_deg, size=size if fine else None)
+                x = np.rot90(x, -int(round(((hd - (heading_deg or 0.0)) % 360) / 90)))
+                if fine:
+                    x = x[off:off + inner, off:off + inner]
+                qmaps[(hd, fine)] = query_map(self.backbone, np.ascontiguousarray(x))
+            return qmaps[(hd, fine)]
 
         for c in cands:
-            r = refine(self.backbone, ds, query_map(self.backbone, view(c.heading_deg, False)), c.col, c.row,
-                       g.scale, margin)
+            r = refine(self.backbone, ds, qmap(c.heading_deg, False), c.col, c.row, g.scale, margin)
             self._move(store, c, r.col, r.row)
             c.refine_score, c.refined = r.score, True
         best = max(cands, key=lambda c: c.refine_score)
-        r = refine(self.backbone, ds, query_map(self.backbone, view(best.heading_deg, True)), best.col, best.row,
-                   FINE * g.scale, 2 * REFINE_STRIDE / g.scale)
-        self._move(store, best, r.col, r.row)
+        d = off / (FINE * g.scale)  # the same offset in map px
+        r = refine(self.backbone, ds, qmap(best.heading_deg, True), best.col + d, best.row + d, FINE * g.scale,
+                   2 * REFINE_STRIDE / g.scale)
+        self._move(store, best, r.col - d, r.row - d)
 
     @staticmethod
     def _move(store: FeatureStore, c: Candidate, col: float, row: float) -> None:

@@ -16,3 +16,8 @@ def test_demo_runs_end_to_end(tmp_path):
     assert len(list((out / "thumbnails").glob("*.png"))) == 14 and (out / "districts.png").is_file()
     assert r["colour_histogram_baseline"]["knn"] < 0.6  # colour alone does not solve it
     assert r["stages"]["classifier"]["cross_provider_accuracy"] > 0.8
+    q = r["stages"]["retrieval"]
+    pos = json.loads((out / "positions.geojson").read_text())
+    assert pos["type"] == "FeatureCollection" and len(pos["features"]) == q["queries"] == 7 * 6
+    assert q["refined"]["median_m"] < 10 and q["retrieval"]["mean_m"] < 100
+    assert "## Where in the district?" in (out / "report.md").read_text()

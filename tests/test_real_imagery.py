@@ -62,11 +62,13 @@ def test_naip_cross_date_retrieval(shared_data, tmp_path):
     naip = shared_data / "naip"
     b = load_backbone("vgg16", "packaged")
     # 500 m windows (100 px at 5 m), 2010 as the reference, 2020 as the query
-    s = build_store(naip / "m_4709963_se_14_1_20100629.tif", tmp_path / "naip.h5", b, window=100, stride=14,
+    # the stride is one block4 cell (7.1 px, 36 m): a dense store costs the same at any stride
+    s = build_store(naip / "m_4709963_se_14_1_20100629.tif", tmp_path / "naip.h5", b, window=100, stride=7,
                     district="naip")
-    r = evaluate_retrieval([(s.path, naip / "m_4709963_se_14_1_20200831.tif")], b, per_district=8,
+    r = evaluate_retrieval([(s.path, naip / "m_4709963_se_14_1_20200831.tif")], b, per_district=12,
                            refine=True)["results"]["all"]
-    # measured here (20 queries, stride 7 px): retrieval median 16.8 m, refined median 3.1 m
+    # measured here (20 queries): retrieval median 16.8 m, refined median 3.1 m; the rural
+    # fields repeat, so a few queries land far away and the mean is much higher
     assert r["retrieval"]["median_m"] <= 50, r
     assert r["refined"]["median_m"] <= 10, r
     assert np.isfinite(r["refined"]["mean_m"])

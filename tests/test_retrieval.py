@@ -16,8 +16,8 @@ from geotiles.patches import ground_m_per_px
 from geotiles.synthetic import SyntheticCity
 from localize.backbones import load_backbone
 from localize.errors import PreprocessingMismatch, QueryError, StoreError
-from localize.featurestore import FeatureStore, build_store
 from localize.features import Grid, dense_features, patch_features
+from localize.featurestore import FeatureStore, build_store
 from localize.geo import footprint, geodesic_m, to_lonlat
 from localize.locate import Locator, gsd_from_camera, to_network
 
@@ -106,10 +106,11 @@ def test_refinement_reaches_metres_across_providers(store, maps, vgg):
     with FeatureStore(store) as st, Locator([st], vgg, top_k=3, refine=True) as loc:
         for col, row in [(40, 60), (200, 210), (230, 20)]:
             img, gsd, lon, lat = cut(maps["query"], col, row)
-            best = loc.locate(img, gsd, heading_deg=0)[0]
+            cands = loc.locate(img, gsd, heading_deg=0)
+            best, top = cands[0], max(cands, key=lambda c: c.score)
             assert best.refined and best.rank == 1
             errs.append(float(geodesic_m(lon, lat, best.lon, best.lat)))
-            raw.append(float(geodesic_m(lon, lat, best.retrieved_lon, best.retrieved_lat)))
+            raw.append(float(geodesic_m(lon, lat, top.retrieved_lon, top.retrieved_lat)))
     # the query rendering is misregistered by 4.3 m on purpose: refined errors sit just above it
     assert np.median(errs) <= 6.0, errs
     assert np.median(errs) < np.median(raw)
@@ -227,6 +228,8 @@ def test_cli_locate_writes_rfc7946(store, maps, tmp_path, capsys):
     p = point["properties"]
     assert p["refined"] and p["error_m"] == pytest.approx(float(geodesic_m(truth[0], truth[1], lon, lat)), abs=0.01)
     assert p["error_m"] < 10
+    # north-up, the upper-left corner is off by as much as the centre
+    assert p["upper_left_error_m"] == pytest.approx(p["error_m"], abs=1.5)
     ring = poly["geometry"]["coordinates"][0]
     assert ring[0] == ring[-1] and len(ring) >= 5
     r = np.array(ring)
