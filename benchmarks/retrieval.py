@@ -61,6 +61,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=2048, help="District edge, px.")
     ap.add_argument("--patch-sample", type=int, default=40, help="Windows timed in per-patch mode.")
+    ap.add_argument("--small", type=int, default=1024, help="District edge (px) of the whole per-patch store.")
     ap.add_argument("--queries", type=int, default=20)
     ap.add_argument("--full", action="store_true", help="Index all seven districts at Table 1 sizes.")
     ap.add_argument("--workdir", default=None, help="With --full: keep (and reuse) the rendered maps here.")
@@ -127,21 +128,22 @@ def main() -> None:
                           "dense_vs_patch_feature_cosine_min": round(float(np.min(cos)), 3)}
 
     # a whole per-patch store, and a dense one, of a smaller district (the per-patch build is slow)
-    small = district_maps(tmp, 1024, ["heliopolis"])["heliopolis"]
+    (tmp / "small").mkdir()
+    small = district_maps(tmp / "small", a.small, ["heliopolis"])["heliopolis"]
     t = time.perf_counter()
     patch_store = build_store(small["reference"], tmp / "patch-small.h5", b, district="heliopolis", mode="patch")
     t_patch_small = time.perf_counter() - t
     t = time.perf_counter()
     dense_small = build_store(small["reference"], tmp / "dense-small.h5", b, district="heliopolis")
     t_dense_small = time.perf_counter() - t
-    out["store_build"]["map_1024px"] = {"windows": dense_small.patches, "dense_s": round(t_dense_small, 1),
+    out["store_build"]["whole_per_patch_store"] = {"map_px": a.small, "windows": dense_small.patches, "dense_s": round(t_dense_small, 1),
                                         "patch_s": round(t_patch_small, 1),
                                         "dense_speedup": round(t_patch_small / t_dense_small, 1)}
     flat = build_store(ref, tmp / "flat.h5", b, district="heliopolis", descriptor="flat")
     ev = {}
     for name, path, q in (("compact_dense", dense.path, qry), ("flat_dense", flat.path, qry),
-                          ("compact_dense_1024px", dense_small.path, small["query"]),
-                          ("compact_patch_1024px", patch_store.path, small["query"])):
+                          ("compact_dense_small_map", dense_small.path, small["query"]),
+                          ("compact_patch_small_map", patch_store.path, small["query"])):
         r = evaluate_retrieval([(path, q)], b, per_district=a.queries, refine=False)["results"]
         ev[name] = {"mean_m": round(r["all"]["retrieval"]["mean_m"], 1), "median_m": round(r["all"]["retrieval"]["median_m"], 1),
                     "bytes_per_patch": r["districts"]["heliopolis"]["store_bytes_per_patch"]}

@@ -121,7 +121,7 @@ def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, *,
             def window_pooled(idx: np.ndarray) -> np.ndarray:
                 return pool_grid(window_maps(idx), grid)
 
-        codec = None
+        codec, fitted = None, {}
         batch = 256 if mode == "dense" else 32
         rng = np.random.default_rng(0)
         if descriptor == "compact":
@@ -129,6 +129,8 @@ def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, *,
             # pooled batch by batch: 2,000 whole block4 windows would be 800 MB
             pooled = np.concatenate([window_pooled(sample[i:i + batch]) for i in range(0, len(sample), batch)])
             codec = CompactCodec.fit(pooled, cell_dims=cell_dims, dims=dims)
+            # the sample's codes now, so a per-patch build never runs the network twice on a window
+            fitted = dict(zip(sample.tolist(), codec.encode_pooled(pooled)))
             del pooled
         ul = cells.astype(np.float64) * g.cell_map_px
         cx, cy = ds.transform @ (ul[:, 1] + window / 2, ul[:, 0] + window / 2)
@@ -148,7 +150,12 @@ def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, *,
                                          chunks=(min(len(cells), max(1, 2 ** 20 // dims_out)), dims_out))
                 for i in range(0, len(cells), batch):
                     idx = np.arange(i, min(i + batch, len(cells)))
-                    dset[idx[0]:idx[-1] + 1] = codec.encode_pooled(window_pooled(idx)) if codec else flat(window_maps(idx))
+                    if codec is None:
+                        dset[idx[0]:idx[-1] + 1] = flat(window_maps(idx))
+                    else:
+                        todo = np.array([j for j in idx if j not in fitted], np.int64)
+                        codes = dict(zip(todo.tolist(), codec.encode_pooled(window_pooled(todo)))) if len(todo) else {}
+                        dset[idx[0]:idx[-1] + 1] = np.stack([fitted[j] if j in fitted else codes[j] for j in idx.tolist()])
                     if progress:
                         progress("descriptors", idx[-1] + 1, len(cells))
                 h5["cells"] = cells.astype(np.int32)
