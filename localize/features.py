@@ -76,7 +76,7 @@ def cell_validity(ds: rasterio.io.DatasetReader, grid: Grid) -> np.ndarray:
 
 
 def dense_features(backbone: Backbone, ds: rasterio.io.DatasetReader, grid: Grid, tap: str, *,
-                   block_cells: int = 40, halo_cells: int = 4,
+                   block_cells: int = 40, halo_cells: int = 2,
                    progress: Callable[[int, int], None] | None = None) -> np.ndarray:
     """The feature map (C, rows, cols) float16 of a whole district map.
 
@@ -87,9 +87,12 @@ def dense_features(backbone: Backbone, ds: rasterio.io.DatasetReader, grid: Grid
     cols = int(ds.width * grid.scale) // grid.cell
     out: np.ndarray | None = None
     c = grid.cell_map_px
-    blocks = [(r0, c0) for r0 in range(0, rows, block_cells) for c0 in range(0, cols, block_cells)]
+    # equal blocks: a ragged last block would pay a whole halo for a sliver of map
+    bh = -(-rows // -(-rows // block_cells))
+    bw = -(-cols // -(-cols // block_cells))
+    blocks = [(r0, c0) for r0 in range(0, rows, bh) for c0 in range(0, cols, bw)]
     for k, (r0, c0) in enumerate(blocks):
-        r1, c1 = min(rows, r0 + block_cells), min(cols, c0 + block_cells)
+        r1, c1 = min(rows, r0 + bh), min(cols, c0 + bw)
         h, w = r1 - r0 + 2 * halo_cells, c1 - c0 + 2 * halo_cells
         rgb, _ = read_scaled(ds, (r0 - halo_cells) * c, (c0 - halo_cells) * c, h * c, w * c,
                              (h * grid.cell, w * grid.cell))
