@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import rasterio
+import torch
 
 
 def rss_mb() -> float:
@@ -162,7 +163,7 @@ def main() -> None:
         for _ in range(10):
             t = time.perf_counter()
             x = to_network(img, gsd, st, 0.0)
-            f = b.features(__import__("torch").from_numpy(x.transpose(2, 0, 1).copy())[None], "block4_pool").numpy()
+            f = b.features(torch.from_numpy(x.transpose(2, 0, 1).copy())[None], "block4_pool").numpy()
             tb.append(time.perf_counter() - t)
             t = time.perf_counter()
             st.search(st.encode(f), 5)

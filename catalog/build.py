@@ -181,19 +181,12 @@ def retrieval_tasks(cat: DistrictCatalog, districts: list[District], quiet: bool
     params = {"stage": "retrieval", **RETRIEVAL_PARAMS, "stores_sha256": [a.sha256 for a in stores]}
 
     def run(out: Path) -> None:
-        import json
-
-        from geotiles.files import atomic_write_bytes
         from localize.backbones import load_backbone
-        from localize.evaluation import evaluate_retrieval, markdown_table
+        from localize.evaluation import evaluate_retrieval, write_evaluation
 
-        r = evaluate_retrieval([(s.path, q.path) for s, q in zip(stores, qmaps)],
-                               load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"]), **RETRIEVAL_PARAMS)
-        res = r["results"]
-        atomic_write_bytes(out.with_name("positions.geojson"), (json.dumps(r["positions"]) + "\n").encode())
-        atomic_write_bytes(out.with_suffix(".md"), markdown_table(res, f"{INDEX_PARAMS['tap']}, "
-                                                                       f"{INDEX_PARAMS['window']} px").encode())
-        atomic_write_bytes(out, (json.dumps(res, indent=2) + "\n").encode())
+        write_evaluation(evaluate_retrieval([(s.path, q.path) for s, q in zip(stores, qmaps)],
+                                            load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"]),
+                                            **RETRIEVAL_PARAMS), out)
         return None
 
     return [Task(None, "retrieval", cat.root / "retrieval.json", params, ["metadata", "evaluation"], run)]

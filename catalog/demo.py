@@ -130,13 +130,11 @@ def run_demo(out: str | Path = "demo-out", *, size_px: int = DEMO_SIZE_PX, jobs:
 
 def classifier_stage(cat: DistrictCatalog, out: Path, backbone: str, log: Callable[[str], None]) -> dict:
     """``dus build``'s patch and classifier stages: train on the reference patches, test on the query ones."""
-    import json as _json
-
     t = time.perf_counter()
     build(cat.root, stages=["patches", "classifier"], backbone=backbone, quiet=True)
     cat = DistrictCatalog.open(cat.root)
     model = cat.city_artefacts()["classifier"].path
-    meta = _json.loads(model.with_suffix(".json").read_text())
+    meta = json.loads(model.with_suffix(".json").read_text())
     shutil.copyfile(model.with_name(f"{model.stem}-confusion.png"), out / "confusion.png")
     test = meta["test"]
     log(f"district classifier ({backbone}): cross-provider accuracy {test['accuracy']:.1%}")
@@ -149,11 +147,9 @@ def classifier_stage(cat: DistrictCatalog, out: Path, backbone: str, log: Callab
 def retrieval_stage(cat: DistrictCatalog, out: Path, log: Callable[[str], None]) -> dict:
     """``dus build``'s index and retrieval stages: a feature store per district, query windows
     localized against it, positions written as GeoJSON."""
-    import json as _json
-
     t = time.perf_counter()
     build(cat.root, stages=["index", "retrieval"], quiet=True)
-    res = _json.loads((cat.root / "retrieval.json").read_text())
+    res = json.loads((cat.root / "retrieval.json").read_text())
     shutil.copyfile(cat.root / "positions.geojson", out / "positions.geojson")
     shutil.copyfile(cat.root / "retrieval.md", out / "retrieval.md")
     a = res["all"]

@@ -26,6 +26,11 @@ from .backbones import Backbone, check_compatible, load_backbone, tensor_digest
 from .errors import ModelError
 
 
+def relabel(y: np.ndarray, names: Sequence[str], classes: Sequence[str]) -> np.ndarray:
+    """Labels ``y`` indexing ``names`` as indices into ``classes`` (districts matched by name)."""
+    return np.array([list(classes).index(n) for n in names], np.int64)[y]
+
+
 def _cache_path(patches: Path, backbone: Backbone, tap: str, view: int, seed: int, pooled: bool) -> Path:
     st = patches.stat()
     key = (f"{patches.resolve()}|{st.st_size}|{st.st_mtime_ns}|{json.dumps(backbone.describe(), sort_keys=True)}"
@@ -50,7 +55,7 @@ def backbone_features(backbone: Backbone, patches: str | Path | Sequence[str | P
     if not isinstance(patches, (str, Path)):  # several files: their districts are matched by name
         parts = [backbone_features(backbone, p, tap, split, view, seed, batch, cache, pooled, progress) for p in patches]
         classes = list(dict.fromkeys(c for _, _, cs in parts for c in cs))
-        labels = [np.array([classes.index(c) for c in cs], np.int64)[y] for _, y, cs in parts]
+        labels = [relabel(y, cs, classes) for _, y, cs in parts]
         return np.concatenate([f for f, _, _ in parts]), np.concatenate(labels), classes
     patches = Path(patches)
     tap = tap or backbone.default_tap
@@ -194,6 +199,8 @@ def train_classifier(backbone: Backbone, train: str | Path | Sequence[str | Path
 
     files = [Path(train)] if isinstance(train, (str, Path)) else [Path(t) for t in train]
     tap = tap or backbone.default_tap
+    if fine_tune and (backbone.name != "vgg16" or tap not in ("block5_pool", "layer18")):
+        raise ModelError("--fine-tune retrains VGG16's last conv block: use --backbone vgg16 with the block5_pool tap")
     has_split, windows = False, set()
     for f in files:
         with h5py.File(f) as h5:
@@ -214,7 +221,7 @@ def train_classifier(backbone: Backbone, train: str | Path | Sequence[str | Path
     if val is not None or has_split:
         xv, yv, vclasses = pooled_features(backbone, val or train, tap, split=None if val else "val",
                                            progress=progress and (lambda d, t: progress("validation features", d, t)))
-        yv = np.array([classes.index(c) for c in vclasses])[yv]
+        yv = relabel(yv, vclasses, classes)
     head, hist = train_head(np.vstack(xs), np.concatenate(ys), classes, epochs=epochs, lr=lr, seed=seed,
                             x_val=xv, y_val=yv)
     meta = {"classes": classes, "backbone": backbone.describe(), "tap": tap, "channels": int(xs[0].shape[1]),
@@ -230,9 +237,6 @@ def train_classifier(backbone: Backbone, train: str | Path | Sequence[str | Path
 
 
 def _fine_tune(backbone, clf, train, val, split, views, seed, epochs, progress):
-    if backbone.name != "vgg16" or clf.meta["tap"] not in ("block5_pool", "layer18"):
-        raise ModelError("--fine-tune retrains VGG16's last conv block: use --backbone vgg16 with the block5_pool tap")
-
     def maps(path, sp, v=0):
         return backbone_features(backbone, path, "block4_pool", split=sp, view=v, seed=seed, pooled=False,
                                  progress=progress and (lambda d, t: progress(f"block4 maps (view {v})", d, t)))
@@ -272,7 +276,7 @@ def _fine_tune(backbone, clf, train, val, split, views, seed, epochs, progress):
     hist = {"tune_loss": losses}
     if val is not None or split == "train":
         xv, yv, vclasses = maps(val or train, None if val else "val")
-        yv = np.array([clf.classes.index(c) for c in vclasses])[yv]
+        yv = relabel(yv, vclasses, clf.classes)
         with torch.no_grad():
             pv = head(tail(torch.from_numpy(xv).float()).mean(dim=(2, 3))).argmax(1).numpy()
         hist["tuned_val_accuracy"] = float((pv == yv).mean())
@@ -288,7 +292,7 @@ def evaluate_classifier(clf: DistrictClassifier, patches: str | Path | Sequence[
     unknown = set(classes) - set(clf.classes)
     if unknown:
         raise ModelError(f"test districts {sorted(unknown)} are unknown to the model (it knows {clf.classes})")
-    y = np.array([clf.classes.index(c) for c in classes])[y]
+    y = relabel(y, classes, clf.classes)
     return metrics(y, clf.predict_features(x).argmax(1), clf.classes)
 
 

@@ -263,11 +263,9 @@ def locate_cmd(stores, model_path, images, gsd, altitude, fov, heading, top_k, r
 def evaluate_retrieval_cmd(stores, query_maps, per_district, top_k, refine, model_path, seed, out_dir, backbone,
                            weights, quiet):
     """Errors in metres of jittered query-provider windows against the stores (Tables 3 and 4)."""
-    from geotiles.files import atomic_write_bytes
-
     from .backbones import load_backbone
     from .classifier import DistrictClassifier
-    from .evaluation import evaluate_retrieval, markdown_table
+    from .evaluation import evaluate_retrieval, write_evaluation
 
     if len(stores) != len(query_maps):
         raise click.UsageError(f"{len(stores)} --store for {len(query_maps)} --query-map: give them in pairs")
@@ -276,11 +274,9 @@ def evaluate_retrieval_cmd(stores, query_maps, per_district, top_k, refine, mode
     r = evaluate_retrieval(list(zip(stores, query_maps)), b, per_district=per_district, top_k=top_k, refine=refine,
                            seed=seed, classifier=clf, log=None if quiet else (lambda m: click.echo(m, err=True)))
     out_dir.mkdir(parents=True, exist_ok=True)
-    res = r["results"]
-    atomic_write_bytes(out_dir / "retrieval.json", (json.dumps(res, indent=2) + "\n").encode())
-    atomic_write_bytes(out_dir / "retrieval.md", markdown_table(res, f"{res['store']['tap']}, {res['store']['window_px']} px").encode())
-    atomic_write_bytes(out_dir / "positions.geojson", (json.dumps(r["positions"]) + "\n").encode())
-    click.echo(json.dumps({"retrieval": res["all"]["retrieval"], "refined": res["all"].get("refined")}))
+    write_evaluation(r, out_dir / "retrieval.json")
+    a = r["results"]["all"]
+    click.echo(json.dumps({"retrieval": a["retrieval"], "refined": a.get("refined")}))
 
 
 COMMANDS = (train_cmd, evaluate_cmd, classify_cmd, index_cmd, locate_cmd, evaluate_retrieval_cmd)

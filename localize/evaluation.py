@@ -138,3 +138,21 @@ def markdown_table(res: dict, title: str) -> str:
                      if s.get("count") else " - | - | - | - |")
         lines.append(line)
     return "\n".join(lines) + "\n"
+
+
+def write_evaluation(r: dict, path: str | Path) -> Path:
+    """Write :func:`evaluate_retrieval`'s output: ``path`` (JSON figures), the same name with
+    ``.md`` (the table) and ``positions.geojson`` beside it, each atomically."""
+    import json
+
+    from geotiles.files import atomic_write_bytes
+
+    from .geo import write_geojson
+
+    path = Path(path)
+    res = r["results"]
+    write_geojson(r["positions"], path.with_name("positions.geojson"), overwrite=True)
+    atomic_write_bytes(path.with_suffix(".md"),
+                       markdown_table(res, f"{res['store']['tap']}, {res['store']['window_px']} px").encode())
+    atomic_write_bytes(path, (json.dumps(res, indent=2) + "\n").encode())
+    return path

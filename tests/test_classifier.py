@@ -108,3 +108,12 @@ def test_fine_tune_last_block(city, tmp_path):
     assert VGG16_LAST_BLOCK == 24
     with pytest.raises(ModelError, match="VGG16"):
         train_classifier(load_backbone("efficientnet-lite0"), tr.path, views=0, epochs=5, fine_tune=True)
+
+
+def test_cli_fine_tune_needs_vgg16(city, tmp_path, capsys):
+    patches = DistrictCatalog.open(city).district("heliopolis").artefacts["reference-patches"].path
+    out = tmp_path / "m.pt"
+    code, _, err = run_dus(capsys, ["train", "--patches", str(patches), "-o", str(out), "--backbone",
+                                    "efficientnet-lite0", "--fine-tune", "-q"])
+    assert code == 2 and "VGG16" in err and err.count("\n") == 0
+    assert not out.exists() and not out.with_suffix(".json").exists()

@@ -261,3 +261,22 @@ def test_cli_index_and_evaluate_retrieval(maps, tmp_path, capsys):
     assert len(pos["features"]) == 3
     code, _, err = run_dus(capsys, ["index", str(tmp_path / "absent.tif"), "-o", str(tmp_path / "x.h5")])
     assert code == 2 and "no such map" in err and not (tmp_path / "x.h5").exists()
+
+
+@pytest.mark.parametrize("case", ["no-scale", "altitude-without-fov", "unpaired", "tiny-image"])
+def test_cli_bad_query_input(store, maps, tmp_path, capsys, case):
+    import cv2
+
+    png = tmp_path / "q.png"
+    cv2.imwrite(str(png), np.zeros((200 if case == "tiny-image" else 600,) * 2 + (3,), np.uint8))
+    out = tmp_path / "p.geojson"
+    args = {
+        "no-scale": ["locate", "--store", str(store), str(png), "-o", str(out)],
+        "altitude-without-fov": ["locate", "--store", str(store), str(png), "--altitude", "300", "-o", str(out)],
+        "unpaired": ["evaluate-retrieval", "--store", str(store), "--store", str(store), "--query-map",
+                     str(maps["query"]), "--out", str(tmp_path / "ev")],
+        "tiny-image": ["locate", "--store", str(store), str(png), "--gsd", "1.0", "-o", str(out)],
+    }[case]
+    code, _, err = run_dus(capsys, args)
+    assert code == 2 and "Traceback" not in err and err.count("\n") == 0, err
+    assert not out.exists() and not (tmp_path / "ev").exists()
