@@ -18,6 +18,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from localize.registry import DEFAULT_BACKBONE
+
+from .errors import UnknownStage
 from .store import District, DistrictCatalog
 
 
@@ -58,9 +61,9 @@ def fetch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True) -> list[T
     """The fetch stage: one district map per role, cut to the district's polygon."""
     from shapely.geometry import shape
 
-    from geotiles import fetch
-    from geotiles.cache import default_cache_dir
     from geotiles.downloader import DownloadOptions
+    from geotiles.files import cache_dir
+    from geotiles.ingest import fetch
 
     tasks = []
     for role, provider in sorted(d.providers.items()):
@@ -69,7 +72,7 @@ def fetch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True) -> list[T
 
         def run(out: Path, provider=provider) -> dict[str, Any]:
             fetch(provider, out, area=shape(d.geometry), zoom=d.zoom, crop=True, overwrite=True, quiet=quiet,
-                  options=DownloadOptions(cache_dir=default_cache_dir()))
+                  options=DownloadOptions(cache_dir=cache_dir("tiles")))
             return _projection_of(out)
 
         tasks.append(Task(d.slug, f"{role}-map", path, params, ["data", role], run))
@@ -107,7 +110,7 @@ def patch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True) -> list[T
 
 #: The classifier stage: the paper's model on the reference patches of every district,
 #: tested on the query patches.
-CLASSIFIER_PARAMS = {"backbone": "vgg16", "weights": "auto", "window": 500, "views": 1, "seed": 0}
+CLASSIFIER_PARAMS = {"backbone": DEFAULT_BACKBONE, "weights": "auto", "window": 500, "views": 1, "seed": 0}
 
 
 def classifier_tasks(cat: DistrictCatalog, districts: list[District], quiet: bool = True,
@@ -142,7 +145,7 @@ def classifier_tasks(cat: DistrictCatalog, districts: list[District], quiet: boo
 
 
 #: The index stage: a dense, compact feature store of each district's reference map.
-INDEX_PARAMS = {"backbone": "vgg16", "weights": "auto", "tap": "block4_pool", "window": 500, "stride": 50,
+INDEX_PARAMS = {"backbone": DEFAULT_BACKBONE, "weights": "auto", "tap": "block4_pool", "window": 500, "stride": 50,
                 "mode": "dense", "descriptor": "compact"}
 
 
@@ -208,6 +211,9 @@ def build(root: str | Path, *, stages: list[str] | None = None, jobs: int = 1, q
     ``backbone`` overrides the classifier stage's (``vgg16``, the paper's).
     """
     t0 = time.perf_counter()
+    unknown = [s for s in stages or [] if s not in STAGES]
+    if unknown:
+        raise UnknownStage(f"unknown stage {unknown[0]!r}: use {', '.join(STAGES)}")
     cat = DistrictCatalog.open(root)
     names = stages or list(STAGES)
     report = BuildReport()

@@ -16,26 +16,27 @@ from pathlib import Path
 
 import numpy as np
 
+from geotiles.errors import InvalidParameter
+from geotiles.files import atomic_copy, atomic_write_text
+from geotiles.imaging import write_png
+from geotiles.maps import DistrictMap
+from geotiles.samplers import GridSampler
 from geotiles.server import TileServer
 from geotiles.synthetic import DEMO_SIZE_PX, SyntheticCity
+from localize.registry import FAST_BACKBONE
 
 from .build import build
 from .store import DistrictCatalog
 
+#: The demo cuts 500 px windows: its districts need a little more.
+DEMO_MIN_SIZE_PX = 512
+
 
 def thumbnail(path: Path, out: Path, max_px: int = 320) -> np.ndarray:
     """Write a PNG overview of a district map (masked pixels white); returns the RGB array."""
-    import cv2
-    import rasterio
-    from rasterio.enums import Resampling
-
-    with rasterio.open(path) as ds:
-        scale = max(ds.width, ds.height) / max_px
-        shape = (max(1, round(ds.height / scale)), max(1, round(ds.width / scale)))
-        rgb = ds.read(out_shape=(3, *shape), resampling=Resampling.average).transpose(1, 2, 0)
-        mask = ds.read_masks(1, out_shape=shape, resampling=Resampling.nearest) > 0
-    rgb = np.where(mask[..., None], rgb, 255).astype(np.uint8)
-    cv2.imwrite(str(out), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    with DistrictMap(path) as m:
+        rgb = m.thumbnail(max_px)
+    write_png(out, rgb)
     return rgb
 
 
@@ -49,31 +50,24 @@ def contact_sheet(rows: list[tuple[str, np.ndarray, np.ndarray]], out: Path, cel
         label = np.full((22, cell, 3), 255, np.uint8)
         cv2.putText(label, name[:22], (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
         cols.append(np.vstack([label, pair[0], np.full((4, cell, 3), 255, np.uint8), pair[1]]))
-    sheet = np.hstack([np.hstack([c, np.full((c.shape[0], 4, 3), 255, np.uint8)]) for c in cols])
-    cv2.imwrite(str(out), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
+    write_png(out, np.hstack([np.hstack([c, np.full((c.shape[0], 4, 3), 255, np.uint8)]) for c in cols]))
 
 
 def sample_windows(path: Path, size: int, stride: int) -> list[np.ndarray]:
-    """Square windows of a district map on a regular grid (only fully valid ones)."""
-    import rasterio
-    from rasterio.windows import Window
-
-    out = []
-    with rasterio.open(path) as ds:
-        for r in range(0, ds.height - size + 1, stride):
-            for c in range(0, ds.width - size + 1, stride):
-                w = Window(c, r, size, size)
-                if ds.read_masks(1, window=w).min() > 0:
-                    out.append(ds.read(window=w).transpose(1, 2, 0))
-    return out
+    """Square windows (size, size, 3) of a district map on a regular grid (only fully valid ones)."""
+    with DistrictMap(path) as m:
+        got = GridSampler(window=size, stride=stride, max_masked=0.0).sample(m.valid_mask())
+        return [img for _, _, img, _ in m.windows(got.positions, size)]
 
 
 def run_demo(out: str | Path = "demo-out", *, size_px: int = DEMO_SIZE_PX, jobs: int = 2, quiet: bool = False,
-             backbone: str = "efficientnet-lite0", log: Callable[[str], None] = print) -> dict:
+             backbone: str = FAST_BACKBONE, log: Callable[[str], None] = print) -> dict:
     """Run the demo into ``out`` (its ``catalog`` folder is made anew) and return the report."""
     from localize.baselines import colour_histogram_baseline
 
     t0 = time.perf_counter()
+    if size_px < DEMO_MIN_SIZE_PX:
+        raise InvalidParameter(f"demo districts must be at least {DEMO_MIN_SIZE_PX} px (500 px windows), got {size_px}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cat_dir = out / "catalog"
@@ -100,10 +94,8 @@ def run_demo(out: str | Path = "demo-out", *, size_px: int = DEMO_SIZE_PX, jobs:
         ref = thumbnail(ref_path, thumbs / f"{d.slug}-reference.png")
         qry = thumbnail(qry_path, thumbs / f"{d.slug}-query.png")
         rows.append((d.name, ref, qry))
-        import rasterio
-
-        with rasterio.open(ref_path) as ds:
-            shape = (ds.width, ds.height)
+        with DistrictMap(ref_path) as m:
+            shape = (m.width, m.height)
         districts.append({"slug": d.slug, "name": d.name, "style": d.style, "map_px": list(shape),
                           "reference_map": str(ref_path.relative_to(out)), "query_map": str(qry_path.relative_to(out))})
         for x in sample_windows(ref_path, 256, 128):
@@ -122,8 +114,8 @@ def run_demo(out: str | Path = "demo-out", *, size_px: int = DEMO_SIZE_PX, jobs:
     report["stages"]["classifier"] = classifier_stage(cat, out, backbone, log)
     report["stages"]["retrieval"] = retrieval_stage(cat, out, log)
     report["seconds"] = round(time.perf_counter() - t0, 1)
-    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
-    (out / "report.md").write_text(markdown_report(report))
+    atomic_write_text(out / "report.json", json.dumps(report, indent=2) + "\n")
+    atomic_write_text(out / "report.md", markdown_report(report))
     log(f"report: {out / 'report.md'}  ({report['seconds']} s)")
     return report
 
@@ -135,7 +127,7 @@ def classifier_stage(cat: DistrictCatalog, out: Path, backbone: str, log: Callab
     cat = DistrictCatalog.open(cat.root)
     model = cat.city_artefacts()["classifier"].path
     meta = json.loads(model.with_suffix(".json").read_text())
-    shutil.copyfile(model.with_name(f"{model.stem}-confusion.png"), out / "confusion.png")
+    atomic_copy(model.with_name(f"{model.stem}-confusion.png"), out / "confusion.png")
     test = meta["test"]
     log(f"district classifier ({backbone}): cross-provider accuracy {test['accuracy']:.1%}")
     return {"backbone": backbone, "window_px": meta["window_px"], "model": str(model.relative_to(out)),
@@ -150,8 +142,8 @@ def retrieval_stage(cat: DistrictCatalog, out: Path, log: Callable[[str], None])
     t = time.perf_counter()
     build(cat.root, stages=["index", "retrieval"], quiet=True)
     res = json.loads((cat.root / "retrieval.json").read_text())
-    shutil.copyfile(cat.root / "positions.geojson", out / "positions.geojson")
-    shutil.copyfile(cat.root / "retrieval.md", out / "retrieval.md")
+    atomic_copy(cat.root / "positions.geojson", out / "positions.geojson")
+    atomic_copy(cat.root / "retrieval.md", out / "retrieval.md")
     a = res["all"]
     log(f"retrieval: median {a['retrieval']['median_m']:.1f} m, refined median {a['refined']['median_m']:.1f} m "
         f"over {a['retrieval']['count']} query windows")

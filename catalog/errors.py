@@ -1,9 +1,14 @@
-"""Typed errors of the catalog and pipeline stages (one line and exit code 2 on the CLI)."""
+"""Typed errors of the catalog and pipeline stages (one line and exit code 2 on the CLI).
+
+:class:`CatalogError` roots them under the project's :class:`geotiles.errors.DusError`.
+"""
 
 from __future__ import annotations
 
+from geotiles.errors import DusError
 
-class CatalogError(Exception):
+
+class CatalogError(DusError):
     """Base class of the catalog's errors."""
 
 
@@ -17,6 +22,10 @@ class CatalogExists(CatalogError, FileExistsError):
 
 class UnknownPreset(CatalogError, ValueError):
     """A preset name that is not known."""
+
+
+class UnknownStage(CatalogError, ValueError):
+    """A build stage name that is not known."""
 
 
 class InvalidSlug(CatalogError, ValueError):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from geotiles.synthetic import CAIRO7, DEMO_SIZE_PX, city_districts
+from geotiles.synthetic import CAIRO7, DEMO_SIZE_PX, ROLES, SPEC_PREFIX, city_districts
 
 from .errors import UnknownPreset
 
@@ -23,6 +23,9 @@ class DistrictTemplate:
 
 
 PRESETS = ("cairo7", "synthetic7")
+#: What a district's providers stand for: ``reference`` is the map the drone carries,
+#: ``query`` stands in for drone footage (the synthetic city renders the same two).
+__all__ = ["PRESETS", "ROLES", "DistrictTemplate", "preset_districts"]
 
 
 def preset_districts(
@@ -41,7 +44,7 @@ def preset_districts(
         size = None if full else (size_px or DEMO_SIZE_PX)
         specs = city_districts("synthetic7", size)
         tag = "full" if size is None else str(size)
-        prov = {r: f"synthetic:synthetic7/{r}@{tag}" for r in ("reference", "query")}
+        prov = {r: f"{SPEC_PREFIX}synthetic7/{r}@{tag}" for r in ROLES}
     else:
         raise UnknownPreset(f"unknown preset {preset!r}: use one of {', '.join(PRESETS)}")
     prov = {**prov, **(providers or {})}

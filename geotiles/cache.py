@@ -1,25 +1,17 @@
 """On-disk tile cache: ``ROOT/PROVIDER-KEY/z/x/y``, holding only tiles that decoded.
 
-Writes are atomic (a temporary file in the same folder, then ``os.replace``),
-so an interrupted run never leaves a truncated tile behind.
+Writes are atomic (:func:`geotiles.files.atomic_write_bytes`), so an interrupted
+run never leaves a truncated tile behind. The default root is
+``geotiles.files.cache_dir("tiles")``.
 """
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import mercantile
 
 from .files import atomic_write_bytes
-
-
-def default_cache_dir() -> Path:
-    """``$DUS_CACHE_DIR``, else ``$XDG_CACHE_HOME/dus/tiles``, else ``~/.cache/dus/tiles``."""
-    if os.environ.get("DUS_CACHE_DIR"):
-        return Path(os.environ["DUS_CACHE_DIR"]) / "tiles"
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return base / "dus" / "tiles"
 
 
 class TileCache:

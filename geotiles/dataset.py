@@ -13,7 +13,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .errors import RasterError
+from .errors import InvalidParameter, PatchFileError
 
 _FIELDS = ("row", "col", "x", "y", "cx", "cy", "lon", "lat", "source", "split")
 
@@ -45,7 +45,7 @@ class PatchDataset:
         self.transform, self.as_tensor = transform, as_tensor
         want = {None: None, "train": 0, "val": 1}
         if split not in want:
-            raise ValueError(f"split must be 'train', 'val' or None, got {split!r}")
+            raise InvalidParameter(f"split must be 'train', 'val' or None, got {split!r}")
         index, names, fields = [], [], {}
         for fi, p in enumerate(self.paths):
             try:
@@ -55,14 +55,14 @@ class PatchDataset:
                     sides = h5["split"][:]
                     fields[fi] = {k: h5[k][:] for k in _FIELDS}
             except (OSError, KeyError) as exc:
-                raise RasterError(f"{p} is not a patch file: {exc}") from exc
+                raise PatchFileError(f"{p} is not a patch file (make one with dus patches): {exc}") from exc
             names += [n for n in file_names if n not in names]
             rows = np.arange(len(labels)) if want[split] is None else np.nonzero(sides == want[split])[0]
             index += [(fi, int(r), file_names[labels[r]]) for r in rows]
         self.classes = list(classes) if classes is not None else names
         missing = {n for _, _, n in index} - set(self.classes)
         if missing:
-            raise ValueError(f"districts {sorted(missing)} are not among classes {self.classes}")
+            raise InvalidParameter(f"districts {sorted(missing)} are not among classes {self.classes}")
         self._index = index
         self._fields = fields
         self._files: dict[int, h5py.File] = {}

@@ -105,9 +105,10 @@ class TileDownloader:
     def __init__(self, provider: Provider, options: DownloadOptions | None = None) -> None:
         self.provider = provider
         self.options = options or DownloadOptions()
+        # only HTTP tiles are cached: a folder or the synthetic city is already at hand
         self.cache = (
             TileCache(self.options.cache_dir, provider.cache_key)
-            if self.options.cache_dir is not None and provider.kind == "url"
+            if self.options.cache_dir is not None and provider.is_http
             else None
         )
         self._limiter = RateLimiter(self.options.rate)
@@ -118,11 +119,6 @@ class TileDownloader:
             timeout=urllib3.Timeout(total=self.options.timeout),
         )
         self._rng = random.Random(self.options.seed)
-        self._render: Callable[[mercantile.Tile], bytes | None] | None = None
-        if provider.kind == "synthetic":
-            from .synthetic import tile_renderer
-
-            self._render = tile_renderer(provider)
 
     # -- one tile -------------------------------------------------------
 
@@ -135,13 +131,8 @@ class TileDownloader:
     def _get_bytes(self, tile: mercantile.Tile) -> tuple[bytes | None, str, bool, tuple | None]:
         """Body of ``tile`` or None, an error text, whether the host was unreachable, and the
         decoded ``(rgb, valid)`` when the body was already decoded (HTTP bodies are, to check them)."""
-        if self.provider.kind == "directory":
-            try:
-                return Path(self.provider.url(tile)).read_bytes(), "", False, None
-            except FileNotFoundError:
-                return None, "", False, None
-        if self._render is not None:
-            return self._render(tile), "", False, None
+        if self.provider.source is not None:
+            return self.provider.source(tile), "", False, None
         url = self.provider.url(tile)
         error, unreachable = "", False
         for attempt in range(self.options.retries + 1):

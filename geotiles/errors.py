@@ -1,15 +1,21 @@
-"""Typed errors of the tile and raster stages.
+"""Typed errors: the project's root :class:`DusError`, and those of the tile and raster stages.
 
-Every class inherits :class:`GeotilesError` and, where one fits, a builtin
-(``ValueError``, ``OSError``), as rasterio's errors do, so callers may catch
-either. The CLI turns any of them into one line on stderr and exit code 2.
+Every error the project raises on purpose inherits :class:`DusError` and, where one
+fits, a builtin (``ValueError``, ``OSError``), as rasterio's errors do, so callers may
+catch either. :mod:`localize` and :mod:`catalog` root their own errors here too
+(``LocalizeError``, ``CatalogError``); the ``dus`` command line turns any ``DusError``
+into one line on stderr and exit code 2.
 """
 
 from __future__ import annotations
 
 
-class GeotilesError(Exception):
-    """Base class of every error raised on purpose by :mod:`geotiles`."""
+class DusError(Exception):
+    """Base class of every error raised on purpose by this project (any package)."""
+
+
+class GeotilesError(DusError):
+    """Base class of :mod:`geotiles`' errors."""
 
 
 class InvalidBBox(GeotilesError, ValueError):
@@ -44,5 +50,9 @@ class RasterError(GeotilesError, ValueError):
     """A raster that is unreadable, corrupt, or lacks georeferencing."""
 
 
+class PatchFileError(GeotilesError, OSError):
+    """A patch file (HDF5) that is missing, corrupt, or not a patch file."""
+
+
 class InvalidParameter(GeotilesError, ValueError):
-    """A numeric parameter out of range (window, stride, jitter...)."""
+    """A parameter out of range or of an unknown kind (window, stride, split, compression...)."""

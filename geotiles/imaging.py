@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import io
+from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
 from .errors import RasterError
+from .files import atomic_write_bytes
 
 _SIGNATURES = (
     (b"\xff\xd8\xff", "jpeg"),
@@ -71,5 +73,10 @@ def encode_jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:
 def encode_png(rgb: np.ndarray) -> bytes:
     """Encode an (H, W, 3|4) uint8 array as PNG bytes."""
     buf = io.BytesIO()
-    Image.fromarray(rgb).save(buf, format="PNG")
+    Image.fromarray(np.ascontiguousarray(rgb)).save(buf, format="PNG")
     return buf.getvalue()
+
+
+def write_png(path: str | Path, rgb: np.ndarray) -> None:
+    """Write an (H, W, 3|4) uint8 RGB array as a PNG file, atomically."""
+    atomic_write_bytes(path, encode_png(rgb))

@@ -16,7 +16,7 @@ HDF5 layout (N patches of H x W pixels)::
            ground_m_per_px (per source), max_masked, split_fraction, split_gap_px, tool_version
 
 Patches keep the map's geometry even when ``resize`` stores them smaller:
-row/col/x/y always describe the original window.
+row/col/x/y always describe the original window (resizing is an area average).
 
 About splits: windows at stride 50 of 500 px overlap by 90%, so a *random*
 train/validation split puts near-copies of every validation patch in the
@@ -29,24 +29,20 @@ overlaps a validation window.
 from __future__ import annotations
 
 import datetime as dt
-import os
 import time
 from collections.abc import Sequence
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import h5py
 import numpy as np
-import rasterio
-from affine import Affine
-from pyproj import Geod, Transformer
-from rasterio.windows import Window
 
 from . import __version__
 from .errors import InvalidParameter, RasterError
-from .files import check_output_path, sha256_file, temp_path
-
-_GEOD = Geod(ellps="WGS84")
+from .files import atomic_output, check_output_path, sha256_file
+from .maps import DistrictMap
+from .samplers import MIN_WINDOW_PX, BalancedSampler, JitteredSampler
 
 
 @dataclass
@@ -72,62 +68,70 @@ class PatchSummary:
         return asdict(self)
 
 
-def ground_m_per_px(ds: rasterio.io.DatasetReader) -> float:
-    """True ground metres per pixel at the map's centre (geodesic, WGS84)."""
-    t = ds.transform
-    cx, cy = t @ (ds.width / 2, ds.height / 2)
-    to_ll = Transformer.from_crs(ds.crs, "EPSG:4326", always_xy=True)
-    (lon0, lon1, lon2), (lat0, lat1, lat2) = to_ll.transform(
-        [cx, cx + t.a, cx + t.b], [cy, cy + t.d, cy + t.e])
-    ew = _GEOD.inv(lon0, lat0, lon1, lat1)[2]
-    ns = _GEOD.inv(lon0, lat0, lon2, lat2)[2]
-    return 0.5 * (ew + ns)
+@dataclass(frozen=True)
+class PatchOptions:
+    """How maps are cut into patches (see :func:`write_patches`)."""
+
+    window: int | None = None
+    window_m: float | None = None
+    stride: int | None = None
+    stride_m: float | None = None
+    balance: int | None = None
+    jitter: int = 0
+    seed: int = 0
+    split: float | None = None
+    split_gap: int = 0
+    max_masked: float = 0.05
+    resize: int | None = None
+
+    def check(self) -> None:
+        if (self.window is None) == (self.window_m is None):
+            raise InvalidParameter("give exactly one of window and window_m")
+        if sum(x is not None for x in (self.stride, self.stride_m, self.balance)) > 1:
+            raise InvalidParameter("give at most one of stride, stride_m and balance")
+        if not 0 <= self.max_masked <= 1:
+            raise InvalidParameter(f"max_masked must lie in [0, 1], got {self.max_masked}")
+        if self.jitter < 0:
+            raise InvalidParameter(f"jitter must be >= 0, got {self.jitter}")
+        if self.split is not None and not 0 < self.split < 1:
+            raise InvalidParameter(f"split must lie in (0, 1), got {self.split}")
+        if self.split_gap < 0:
+            raise InvalidParameter(f"split_gap must be >= 0, got {self.split_gap}")
+        if self.resize is not None and self.resize < 8:
+            raise InvalidParameter(f"resize must be >= 8 px, got {self.resize}")
+        if self.balance is not None and self.balance < 1:
+            raise InvalidParameter(f"balance must be >= 1, got {self.balance}")
 
 
-def open_map(path: str | Path) -> rasterio.io.DatasetReader:
-    """Open a district map, refusing unreadable, corrupt or ungeoreferenced files."""
-    path = Path(path)
-    if not path.is_file():
-        raise RasterError(f"no such map: {path}")
-    try:
-        ds = rasterio.open(path)
-    except rasterio.errors.RasterioIOError as exc:
-        raise RasterError(f"cannot read {path} as a raster (corrupt or not a GeoTIFF): {str(exc).splitlines()[0]}") from exc
-    if ds.crs is None or ds.transform == Affine.identity():
-        ds.close()
-        raise RasterError(f"{path} has no georeferencing: a CRS and a geotransform are required")
-    if ds.count < 3:
-        ds.close()
-        raise RasterError(f"{path} has {ds.count} band(s): RGB maps are required")
-    return ds
+@dataclass(frozen=True)
+class MapWindows:
+    """The windows chosen on one map: upper-left (row, col) positions and their split side."""
+
+    name: str
+    map: DistrictMap
+    positions: np.ndarray
+    sides: np.ndarray
+    stride: int
+    skipped: int
+    dropped: int
 
 
-def grid_positions(width: int, height: int, window: int, stride: int) -> np.ndarray:
-    """Upper-left (row, col) of every window on a regular grid, (N, 2) int."""
-    rows = np.arange(0, height - window + 1, stride)
-    cols = np.arange(0, width - window + 1, stride)
-    r, c = np.meshgrid(rows, cols, indexing="ij")
-    return np.column_stack([r.ravel(), c.ravel()]).astype(np.int64)
+@dataclass(frozen=True)
+class PatchPlan:
+    """Every window of every map, and how patches are stored."""
 
+    window: int
+    size: int
+    options: PatchOptions
+    maps: list[MapWindows]
 
-def jitter_positions(pos: np.ndarray, jitter: int, width: int, height: int, window: int,
-                     rng: np.random.Generator) -> np.ndarray:
-    """Move every window by a uniform integer in [-jitter, jitter] per axis, kept inside the map."""
-    if jitter <= 0:
-        return pos
-    moved = pos + rng.integers(-jitter, jitter + 1, size=pos.shape)
-    moved[:, 0] = np.clip(moved[:, 0], 0, height - window)
-    moved[:, 1] = np.clip(moved[:, 1], 0, width - window)
-    return moved
+    @property
+    def count(self) -> int:
+        return sum(len(m.positions) for m in self.maps)
 
-
-def masked_fraction(valid: np.ndarray, pos: np.ndarray, window: int) -> np.ndarray:
-    """Share of masked pixels in each window, from an integral image of the valid mask."""
-    ii = np.zeros((valid.shape[0] + 1, valid.shape[1] + 1), np.int64)
-    ii[1:, 1:] = np.cumsum(np.cumsum(valid, 0, dtype=np.int64), 1)
-    r, c = pos[:, 0], pos[:, 1]
-    s = ii[r + window, c + window] - ii[r, c + window] - ii[r + window, c] + ii[r, c]
-    return 1.0 - s / float(window * window)
+    @property
+    def district_names(self) -> list[str]:
+        return list(dict.fromkeys(m.name for m in self.maps))
 
 
 def split_sides(pos: np.ndarray, window: int, height: int, fraction: float, gap: int,
@@ -153,35 +157,43 @@ def split_sides(pos: np.ndarray, window: int, height: int, fraction: float, gap:
     return out
 
 
-def balanced_stride(width: int, height: int, window: int, target: int, valid: np.ndarray, max_masked: float) -> int:
-    """The stride whose grid yields the count of usable windows closest to ``target``."""
-    best, best_err = 1, None
-    lo, hi = 1, max(width, height)
-    counts = {}
-
-    def count(s: int) -> int:
-        if s not in counts:
-            p = grid_positions(width, height, window, s)
-            counts[s] = int((masked_fraction(valid, p, window) <= max_masked).sum()) if len(p) else 0
-        return counts[s]
-
-    while lo < hi:  # count falls as the stride grows
-        mid = (lo + hi) // 2
-        if count(mid) > target:
-            lo = mid + 1
+def plan_patches(maps: Sequence[DistrictMap], names: Sequence[str], options: PatchOptions) -> PatchPlan:
+    """Choose every map's windows: stride (pixels, metres or balanced), jitter, masked windows
+    skipped, split sides."""
+    o = options
+    crs0 = maps[0].crs
+    for m in maps:
+        if m.crs != crs0:
+            raise RasterError(f"maps are in different CRSs: {maps[0].path} is {crs0.to_string()}, "
+                              f"{m.path} is {m.crs.to_string()}")
+    win = int(o.window) if o.window is not None else int(round(o.window_m / maps[0].gsd_m))  # type: ignore[operator]
+    if win < MIN_WINDOW_PX:
+        raise InvalidParameter(f"window must be >= {MIN_WINDOW_PX} px, got {win}")
+    chosen = []
+    for i, (m, name) in enumerate(zip(maps, names)):
+        if win > m.width or win > m.height:
+            raise InvalidParameter(f"window of {win} px is larger than {m.path} ({m.width} x {m.height} px)")
+        valid = m.valid_mask()
+        if o.balance is not None:
+            stride = BalancedSampler(window=win, max_masked=o.max_masked, target=o.balance).stride_for(valid)
+        elif o.stride_m is not None:
+            stride = int(round(o.stride_m / m.gsd_m))
         else:
-            hi = mid
-    for s in (lo - 1, lo, lo + 1):
-        if s >= 1:
-            err = abs(count(s) - target)
-            if best_err is None or err < best_err:
-                best, best_err = s, err
-    return best
-
-
-def default_district_name(path: Path) -> str:
-    """A catalog map ``<slug>/reference.tif`` is named by its folder; others by their stem."""
-    return path.parent.name if path.stem in ("reference", "query") else path.stem
+            stride = int(o.stride) if o.stride is not None else win
+        if stride <= 0:
+            raise InvalidParameter(f"stride must be > 0, got {stride}")
+        got = JitteredSampler(window=win, max_masked=o.max_masked, stride=stride, jitter=o.jitter,
+                              seed=(o.seed, i)).sample(valid)
+        pos, sides, dropped = got.positions, np.full(len(got), -1, np.int8), 0
+        if o.split is not None:
+            sides = split_sides(pos, win, m.height, o.split, o.split_gap, np.random.default_rng([o.seed, i]))
+            dropped = int((sides < 0).sum())
+            pos, sides = pos[sides >= 0], sides[sides >= 0]
+        chosen.append(MapWindows(name, m, pos, sides, stride, got.skipped, dropped))
+    plan = PatchPlan(win, o.resize or win, o, chosen)
+    if plan.count == 0:
+        raise InvalidParameter("no window qualifies (all masked, or the maps are too small)")
+    return plan
 
 
 def write_patches(
@@ -205,146 +217,78 @@ def write_patches(
     """Cut district maps into labelled windows and write them to one HDF5 file.
 
     Window and stride are pixels, or ground metres (``window_m``, ``stride_m``) converted
-    with each map's ground resolution. ``balance`` picks each map's stride so each yields
-    about that many patches. ``jitter`` moves every window by a seeded uniform integer.
-    ``split`` is the share of each map's rows kept for validation, as one band, with a
-    ``split_gap`` (px, default 0) between the bands. Windows with more than ``max_masked`` of masked pixels are skipped.
+    with each map's ground metres per pixel. ``balance`` picks each map's stride so each
+    yields about that many patches. ``jitter`` moves every window by a seeded uniform
+    integer. ``split`` is the share of each map's rows kept for validation, as one band,
+    with a ``split_gap`` (px, default 0) between the bands. Windows with more than
+    ``max_masked`` of masked pixels are skipped. ``names`` label the maps (default:
+    :func:`geotiles.maps.default_district_name`).
     """
-
     t0 = time.perf_counter()
     out = check_output_path(output, overwrite)
+    options = PatchOptions(window, window_m, stride, stride_m, balance, jitter, seed, split, split_gap or 0,
+                           max_masked, resize)
+    options.check()
     if not maps:
         raise InvalidParameter("no maps given")
-    names = list(names) if names else [default_district_name(Path(m)) for m in maps]
-    if len(names) != len(maps):
-        raise InvalidParameter(f"{len(names)} names for {len(maps)} maps")
-    if (window is None) == (window_m is None):
-        raise InvalidParameter("give exactly one of window and window_m")
-    if sum(x is not None for x in (stride, stride_m, balance)) > 1:
-        raise InvalidParameter("give at most one of stride, stride_m and balance")
-    if not 0 <= max_masked <= 1:
-        raise InvalidParameter(f"max_masked must lie in [0, 1], got {max_masked}")
-    if jitter < 0:
-        raise InvalidParameter(f"jitter must be >= 0, got {jitter}")
-    if split is not None and not 0 < split < 1:
-        raise InvalidParameter(f"split must lie in (0, 1), got {split}")
-    if resize is not None and resize < 8:
-        raise InvalidParameter(f"resize must be >= 8 px, got {resize}")
-    datasets = [open_map(m) for m in maps]
-    try:
-        return _write_patches(maps, out, datasets, names, window, window_m, stride, stride_m, balance, jitter, seed,
-                              split, split_gap, max_masked, resize, t0)
-    except rasterio.errors.RasterioError as exc:
-        raise RasterError(f"cannot read the maps (corrupt or truncated?): {str(exc).splitlines()[0]}") from exc
-    finally:
-        for ds in datasets:
-            ds.close()
+    with ExitStack() as stack:
+        opened = [stack.enter_context(DistrictMap(m)) for m in maps]
+        names = list(names) if names else [m.district_name for m in opened]
+        if len(names) != len(maps):
+            raise InvalidParameter(f"{len(names)} names for {len(maps)} maps")
+        plan = plan_patches(opened, names, options)
+        with atomic_output(out) as tmp:
+            _write_hdf5(plan, tmp)
+    per: dict[str, int] = {}
+    for m in plan.maps:
+        per[m.name] = per.get(m.name, 0) + len(m.positions)
+    return PatchSummary(str(out), plan.count, per, sum(m.skipped for m in plan.maps),
+                        sum(m.dropped for m in plan.maps), plan.window, [m.stride for m in plan.maps],
+                        time.perf_counter() - t0)
 
 
-def _write_patches(maps, out, datasets, names, window, window_m, stride, stride_m, balance, jitter, seed, split,
-                   split_gap, max_masked, resize, t0) -> PatchSummary:
-
-    crs0 = datasets[0].crs
-    for m, ds in zip(maps, datasets):
-        if ds.crs != crs0:
-            raise RasterError(f"maps are in different CRSs: {maps[0]} is {crs0.to_string()}, {m} is {ds.crs.to_string()}")
-    gsd = [ground_m_per_px(ds) for ds in datasets]
-    win = int(window) if window is not None else int(round(window_m / gsd[0]))  # type: ignore[operator]
-    if win < 8:
-        raise InvalidParameter(f"window must be >= 8 px, got {win}")
-    plans = []
-    skipped = dropped = 0
-    strides = []
-    for i, ds in enumerate(datasets):
-        if win > ds.width or win > ds.height:
-            raise InvalidParameter(f"window of {win} px is larger than {maps[i]} ({ds.width} x {ds.height} px)")
-        valid = ds.read_masks(1) > 0
-        if balance is not None:
-            if balance < 1:
-                raise InvalidParameter(f"balance must be >= 1, got {balance}")
-            s = balanced_stride(ds.width, ds.height, win, balance, valid, max_masked)
-        elif stride_m is not None:
-            s = int(round(stride_m / gsd[i]))
-        else:
-            s = int(stride) if stride is not None else win
-        if s <= 0:
-            raise InvalidParameter(f"stride must be > 0, got {s}")
-        strides.append(s)
-        rng = np.random.default_rng([seed, i])
-        pos = jitter_positions(grid_positions(ds.width, ds.height, win, s), jitter, ds.width, ds.height, win, rng)
-        keep = masked_fraction(valid, pos, win) <= max_masked
-        skipped += int((~keep).sum())
-        pos = pos[keep]
-        side = np.full(len(pos), -1, np.int8)
-        if split is not None:
-            side = split_sides(pos, win, ds.height, split, split_gap if split_gap is not None else 0, rng)
-            dropped += int((side < 0).sum())
-            pos, side = pos[side >= 0], side[side >= 0]
-        plans.append((pos, side))
-    n = sum(len(p) for p, _ in plans)
-    if n == 0:
-        raise InvalidParameter("no window qualifies (all masked, or the maps are too small)")
-    size = resize or win
-    tmp = temp_path(out, ".h5")
-    try:
-        _write(tmp, datasets, maps, names, plans, win, size, strides, jitter, seed, gsd, max_masked, split,
-               split_gap or 0)
-        os.replace(tmp, out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    per = {}
-    for name, (pos, _) in zip(names, plans):
-        per[name] = per.get(name, 0) + len(pos)
-    return PatchSummary(str(out), n, per, skipped, dropped, win, strides, time.perf_counter() - t0)
-
-
-def _write(tmp, datasets, maps, names, plans, win, size, strides, jitter, seed, gsd, max_masked, split, gap):
-    import cv2
-
-    district_names = list(dict.fromkeys(names))
-    n = sum(len(p) for p, _ in plans)
-    to_ll = Transformer.from_crs(datasets[0].crs, "EPSG:4326", always_xy=True)
-    with h5py.File(tmp, "w") as h5:
-        pd = h5.create_dataset("patches", (n, size, size, 3), np.uint8, chunks=(1, size, size, 3), compression="lzf")
-        cols = {k: h5.create_dataset(k, (n,), dt_) for k, dt_ in (
-            ("label", np.int16), ("source", np.int16), ("row", np.int32), ("col", np.int32), ("x", np.float64),
+_COLUMNS = (("label", np.int16), ("source", np.int16), ("row", np.int32), ("col", np.int32), ("x", np.float64),
             ("y", np.float64), ("cx", np.float64), ("cy", np.float64), ("lon", np.float64), ("lat", np.float64),
-            ("split", np.int8))}
+            ("split", np.int8))
+
+
+def _write_hdf5(plan: PatchPlan, path: Path) -> None:
+    """Write the plan's patches and their records to a new HDF5 file at ``path``."""
+    n, size, win, o = plan.count, plan.size, plan.window, plan.options
+    names = plan.district_names
+    with h5py.File(path, "w") as h5:
+        pd = h5.create_dataset("patches", (n, size, size, 3), np.uint8, chunks=(1, size, size, 3), compression="lzf")
+        cols = {k: h5.create_dataset(k, (n,), t) for k, t in _COLUMNS}
         k = 0
-        for i, (ds, (pos, side)) in enumerate(zip(datasets, plans)):
-            t = ds.transform
-            m = len(pos)
-            if not m:
+        for i, mw in enumerate(plan.maps):
+            m, pos = mw.map, mw.positions
+            if not len(pos):
                 continue
             r, c = pos[:, 0], pos[:, 1]
-            x, y = t.c + c * t.a + r * t.b, t.f + c * t.d + r * t.e
-            cx, cy = t.c + (c + win / 2) * t.a + (r + win / 2) * t.b, t.f + (c + win / 2) * t.d + (r + win / 2) * t.e
-            lon, lat = to_ll.transform(cx, cy)
-            sl = slice(k, k + m)
-            for key, val in (("label", district_names.index(names[i])), ("source", i), ("row", r), ("col", c),
-                             ("x", x), ("y", y), ("cx", cx), ("cy", cy), ("lon", lon), ("lat", lat), ("split", side)):
+            x, y = m.xy(c, r)
+            cx, cy = m.window_centre(c, r, win)
+            lon, lat = m.lonlat(c + win / 2, r + win / 2)
+            sl = slice(k, k + len(pos))
+            for key, val in (("label", names.index(mw.name)), ("source", i), ("row", r), ("col", c), ("x", x),
+                             ("y", y), ("cx", cx), ("cy", cy), ("lon", lon), ("lat", lat), ("split", mw.sides)):
                 cols[key][sl] = val
-            for j, (rr, cc) in enumerate(pos):
-                img = ds.read(indexes=[1, 2, 3], window=Window(int(cc), int(rr), win, win)).transpose(1, 2, 0)
-                if size != win:
-                    img = cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
+            for j, (_, _, img, _) in enumerate(m.windows(pos, win, size)):
                 pd[k + j] = img
-            k += m
+            k += len(pos)
         a = h5.attrs
-        a["crs"] = datasets[0].crs.to_wkt()
-        a["transforms"] = np.array([ds.transform.to_gdal() for ds in datasets])  # GDAL 6-tuples
-        a["source_files"] = [str(Path(m).resolve()) for m in maps]
-        a["source_sha256"] = [sha256_file(m) for m in maps]
-        a["district_names"] = district_names
+        a["crs"] = plan.maps[0].map.crs.to_wkt()
+        a["transforms"] = np.array([mw.map.transform.to_gdal() for mw in plan.maps])  # GDAL 6-tuples
+        a["source_files"] = [str(mw.map.path.resolve()) for mw in plan.maps]
+        a["source_sha256"] = [sha256_file(mw.map.path) for mw in plan.maps]
+        a["district_names"] = names
         a["window_px"] = win
-        a["stride_px"] = np.array(strides)
-        a["jitter_px"] = jitter
-        a["seed"] = seed
+        a["stride_px"] = np.array([mw.stride for mw in plan.maps])
+        a["jitter_px"] = o.jitter
+        a["seed"] = o.seed
         a["resize_px"] = size
-        a["ground_m_per_px"] = np.array(gsd)
-        a["max_masked"] = max_masked
-        a["split_fraction"] = split if split is not None else -1.0
-        a["split_gap_px"] = gap if split is not None else -1
+        a["ground_m_per_px"] = np.array([mw.map.gsd_m for mw in plan.maps])
+        a["max_masked"] = o.max_masked
+        a["split_fraction"] = o.split if o.split is not None else -1.0
+        a["split_gap_px"] = o.split_gap if o.split is not None else -1
         a["created"] = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
         a["tool_version"] = __version__

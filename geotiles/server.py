@@ -1,4 +1,4 @@
-"""A loopback tile server over a tile pyramid folder or the synthetic city.
+"""A loopback tile server over any tile source (a pyramid folder, the synthetic city...).
 
 URLs (any extension; the body's type is sniffed and sent as Content-Type):
 
@@ -18,11 +18,10 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from pathlib import Path
 
 import mercantile
 
-from .errors import InvalidZoom, ProviderError
+from .errors import InvalidZoom
 from .imaging import sniff
 from .tilemath import MAX_ZOOM, quadkey_to_tile
 
@@ -40,30 +39,9 @@ class Reply:
     headers: dict[str, str] = field(default_factory=dict)
 
 
-#: A tile source: tile -> body bytes, None for 404, or a :class:`Reply`.
-TileSource = Callable[[mercantile.Tile], "bytes | None | Reply"]
-
-
-def directory_source(root: str | Path) -> TileSource:
-    """Serve ``ROOT/{z}/{x}/{y}.*`` (any image extension; the first one seen is tried first)."""
-    root = Path(root)
-    if not root.is_dir():
-        raise ProviderError(f"tile directory does not exist: {root}")
-    suffixes = [".png", ".jpg", ".jpeg", ".webp", ".tif", ".tiff"]
-
-    def source(tile: mercantile.Tile) -> bytes | None:
-        base = root / str(tile.z) / str(tile.x) / str(tile.y)
-        for i, ext in enumerate(suffixes):
-            try:
-                data = base.with_suffix(ext).read_bytes()
-            except (FileNotFoundError, NotADirectoryError):
-                continue
-            if i:  # most pyramids use one extension: try it first next time
-                suffixes.insert(0, suffixes.pop(i))
-            return data
-        return None
-
-    return source
+#: What the server serves: a tile source (:mod:`geotiles.sources`), which may also answer a
+#: :class:`Reply` to play a faulty server.
+ServedSource = Callable[[mercantile.Tile], "bytes | None | Reply"]
 
 
 def parse_tile_path(path: str) -> mercantile.Tile | None:
@@ -142,7 +120,7 @@ class _TileHTTPServer(ThreadingHTTPServer):
         super().handle_error(request, client_address)
     allow_reuse_address = True
 
-    def __init__(self, addr, source: TileSource, verbose: bool) -> None:
+    def __init__(self, addr, source: ServedSource, verbose: bool) -> None:
         super().__init__(addr, _Handler)
         self.source, self.verbose, self.count = source, verbose, 0
 
@@ -155,7 +133,7 @@ class TileServer:
     'http://127.0.0.1:40123/{z}/{x}/{y}.jpg'
     """
 
-    def __init__(self, source: TileSource, host: str = "127.0.0.1", port: int = 0, verbose: bool = False) -> None:
+    def __init__(self, source: ServedSource, host: str = "127.0.0.1", port: int = 0, verbose: bool = False) -> None:
         self._httpd = _TileHTTPServer((host, port), source, verbose)
         self._thread: threading.Thread | None = None
 

@@ -2,8 +2,9 @@
 
 Names carry their units: ``lnglat`` values are degrees (WGS84), ``xy`` values
 are Web Mercator metres (which are *not* ground metres: at latitude phi one
-Web Mercator metre is about ``cos(phi)`` metres on the ground), and
-``ground_resolution`` is true metres per pixel on the WGS84 ellipsoid.
+Web Mercator metre is about ``cos(phi)`` metres on the ground),
+``mercator_m_per_px`` is a pixel's size in Web Mercator metres, and ``gsd_m`` is
+true ground metres per pixel on the WGS84 ellipsoid.
 """
 
 from __future__ import annotations
@@ -13,17 +14,15 @@ from typing import NamedTuple
 
 import mercantile
 from affine import Affine
-from pyproj import Geod
 
 from .errors import InvalidBBox, InvalidZoom
+from .geodesy import GEOD
 
 #: Web Mercator's latitude limit, degrees.
 MAX_LATITUDE = 85.0511287798066
 #: Half the Web Mercator world width, metres (EPSG:3857 units).
 ORIGIN_SHIFT = math.pi * 6378137.0
 MIN_ZOOM, MAX_ZOOM = 0, 23
-
-_GEOD = Geod(ellps="WGS84")
 
 
 class LngLatBbox(NamedTuple):
@@ -105,37 +104,37 @@ def tile_span(zoom: int) -> float:
     return 2.0 * ORIGIN_SHIFT / (1 << zoom)
 
 
-def mercator_resolution(zoom: int, tile_size: int = 256) -> float:
+def mercator_m_per_px(zoom: int, tile_size: int = 256) -> float:
     """Pixel size at ``zoom`` in Web Mercator metres (1.194 at zoom 17, 256 px tiles)."""
     return tile_span(zoom) / tile_size
 
 
-def ground_resolution(lat: float, zoom: int, tile_size: int = 256) -> float:
+def gsd_m_at(lat: float, zoom: int, tile_size: int = 256) -> float:
     """True ground metres per pixel at latitude ``lat`` (degrees), on the WGS84 ellipsoid.
 
     The mean of the east-west and north-south geodesic lengths of one pixel
     (Web Mercator is not conformal on the ellipsoid, so they differ by a few
     parts per thousand). At Cairo (30.05 N) and zoom 17 this is about 1.03 m.
     """
-    res = mercator_resolution(zoom, tile_size)
+    step = mercator_m_per_px(zoom, tile_size)
     x0, y0 = mercantile.xy(0.0, lat)
-    lon1, lat1 = mercantile.lnglat(x0 + res, y0)
-    lon2, lat2 = mercantile.lnglat(x0, y0 + res)
-    _, _, ew = _GEOD.inv(0.0, lat, lon1, lat1)
-    _, _, ns = _GEOD.inv(0.0, lat, lon2, lat2)
+    lon1, lat1 = mercantile.lnglat(x0 + step, y0)
+    lon2, lat2 = mercantile.lnglat(x0, y0 + step)
+    _, _, ew = GEOD.inv(0.0, lat, lon1, lat1)
+    _, _, ns = GEOD.inv(0.0, lat, lon2, lat2)
     return 0.5 * (ew + ns)
 
 
-def zoom_for_resolution(lat: float, metres: float, tile_size: int = 256) -> int:
-    """The coarsest zoom whose ground resolution at ``lat`` is ``metres`` per pixel or finer."""
-    if not math.isfinite(metres) or metres <= 0:
-        raise InvalidZoom(f"resolution must be a positive number of metres, got {metres}")
+def zoom_for_gsd(lat: float, gsd_m: float, tile_size: int = 256) -> int:
+    """The coarsest zoom whose ground metres per pixel at ``lat`` are ``gsd_m`` or finer."""
+    if not math.isfinite(gsd_m) or gsd_m <= 0:
+        raise InvalidZoom(f"resolution must be a positive number of metres, got {gsd_m}")
     for zoom in range(MIN_ZOOM, MAX_ZOOM + 1):
-        if ground_resolution(lat, zoom, tile_size) <= metres:
+        if gsd_m_at(lat, zoom, tile_size) <= gsd_m:
             return zoom
     raise InvalidZoom(
-        f"{metres} m/px is finer than zoom {MAX_ZOOM} gives at latitude {lat:.4f} "
-        f"({ground_resolution(lat, MAX_ZOOM, tile_size):.4f} m/px)"
+        f"{gsd_m} m/px is finer than zoom {MAX_ZOOM} gives at latitude {lat:.4f} "
+        f"({gsd_m_at(lat, MAX_ZOOM, tile_size):.4f} m/px)"
     )
 
 
@@ -169,8 +168,8 @@ def mosaic_transform(tiles: TileRange, tile_size: int = 256) -> Affine:
     the tile size: pixel (0, 0)'s *corner*, not its centre, sits at the origin.
     """
     ul = mercantile.xy_bounds(mercantile.Tile(tiles.xmin, tiles.ymin, tiles.zoom))
-    res = mercator_resolution(tiles.zoom, tile_size)
-    return Affine(res, 0.0, ul.left, 0.0, -res, ul.top)
+    step = mercator_m_per_px(tiles.zoom, tile_size)
+    return Affine(step, 0.0, ul.left, 0.0, -step, ul.top)
 
 
 def quadkey(tile: mercantile.Tile) -> str:

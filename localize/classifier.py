@@ -13,7 +13,6 @@ import copy
 import dataclasses
 import hashlib
 import json
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +20,8 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+
+from geotiles.files import atomic_output, atomic_write_text
 
 from .backbones import Backbone, check_compatible, load_backbone, tensor_digest
 from .errors import ModelError
@@ -73,9 +74,8 @@ def backbone_features(backbone: Backbone, patches: str | Path | Sequence[str | P
                 progress(min(i + batch, len(full)), len(full))
         feats = np.concatenate(out)
         if cache:
-            tmp = path.with_suffix(f".tmp{os.getpid()}.npy")
-            np.save(tmp, feats)
-            os.replace(tmp, path)
+            with atomic_output(path) as tmp:
+                np.save(tmp, feats)
     labels = full.labels
     if split is not None:
         sel = PatchDataset(patches, split=split)
@@ -121,13 +121,9 @@ class DistrictClassifier:
         path = Path(path)
         state = dict(self.head.state_dict())
         state.update({f"backbone.{k}": v for k, v in (self.tuned or {}).items()})
-        tmp = path.with_suffix(f".tmp{os.getpid()}")
-        torch.save(state, tmp)
-        os.replace(tmp, path)
-        side = path.with_suffix(".json")
-        tmpj = side.with_suffix(f".tmp{os.getpid()}")
-        tmpj.write_text(json.dumps(self.meta, indent=2) + "\n")
-        os.replace(tmpj, side)
+        with atomic_output(path) as tmp:
+            torch.save(state, tmp)
+        atomic_write_text(path.with_suffix(".json"), json.dumps(self.meta, indent=2) + "\n")
 
     @classmethod
     def load(cls, path: str | Path) -> DistrictClassifier:
@@ -160,6 +156,15 @@ class DistrictClassifier:
     def predict_features(self, feats: np.ndarray) -> np.ndarray:
         """Class probabilities (N, K) of pooled features."""
         return torch.softmax(self.head(torch.from_numpy(np.asarray(feats, np.float32))), 1).numpy()
+
+    @torch.no_grad()
+    def predict_image(self, image: np.ndarray, backbone: Backbone | None = None) -> np.ndarray:
+        """Class probabilities (K,) of one RGB image (H, W, 3) uint8, resized to the model's input."""
+        import cv2
+
+        size = int(self.meta.get("input_px", 224))
+        x = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
+        return self.predict_images(torch.from_numpy(x.transpose(2, 0, 1).copy())[None], backbone)[0]
 
     @torch.no_grad()
     def predict_images(self, images: torch.Tensor, backbone: Backbone | None = None) -> np.ndarray:
@@ -361,5 +366,6 @@ def plot_confusion(m: dict, path: str | Path, title: str = "") -> None:
     ax.set_ylabel("true district")
     ax.set_title(title or f"accuracy {m['accuracy']:.1%}")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)

@@ -17,16 +17,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import LocalizeError
+from .errors import StoreError
+from .registry import DESCRIPTORS
 
-DESCRIPTORS = ("compact", "flat")
+__all__ = ["DESCRIPTORS", "CompactCodec", "box_pool", "flat", "pool_grid"]
 
 
 def pool_grid(maps: np.ndarray, grid: int) -> np.ndarray:
     """Average-pool window maps (N, C, n, n) to (N, C, grid, grid); n must be a multiple of grid."""
     n = maps.shape[-1]
     if n % grid:
-        raise LocalizeError(f"a window of {n} cells does not pool to a {grid} x {grid} grid")
+        raise StoreError(f"a window of {n} cells does not pool to a {grid} x {grid} grid")
     k = n // grid
     return maps.reshape(*maps.shape[:2], grid, k, grid, k).mean(axis=(3, 5), dtype=np.float32)
 

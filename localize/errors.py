@@ -1,10 +1,19 @@
-"""Typed errors of the localization stages (one line and exit code 2 on the CLI)."""
+"""Typed errors of the localization stages (one line and exit code 2 on the CLI).
+
+:class:`LocalizeError` roots them under the project's :class:`geotiles.errors.DusError`.
+"""
 
 from __future__ import annotations
 
+from geotiles.errors import DusError
 
-class LocalizeError(Exception):
+
+class LocalizeError(DusError):
     """Base class of :mod:`localize`'s errors."""
+
+
+class UnknownBackbone(LocalizeError, ValueError):
+    """A backbone, tap or layer name that no backbone knows."""
 
 
 class WeightsNotFound(LocalizeError, FileNotFoundError):

@@ -1,48 +1,48 @@
-"""Retrieval evaluation: jittered query windows of the query maps against the reference stores.
+"""Retrieval evaluation: random windows of the query maps against the reference stores.
 
 As the paper's section 5.2.1: query windows are cut from the query provider's map at
 seeded random positions (fully valid), localized against the district's store, and
 their predicted centres compared with their true centres on the WGS84 ellipsoid.
 Reported per district: mean, median and 90th-percentile error (m), recall within
-25/50/100 m, and the paper's upper-left-pixel error, without and with refinement.
+25/50/100 m, and the paper's upper-left-corner error, without and with refinement.
 """
 
 from __future__ import annotations
 
+import json
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import rasterio
 from rasterio.windows import Window
+
+from geotiles.files import atomic_write_text
+from geotiles.geodesy import feature_collection, geodesic_m, write_geojson
+from geotiles.maps import DistrictMap
+from geotiles.samplers import RandomSampler
 
 from .backbones import Backbone
 from .featurestore import FeatureStore
-from .geo import feature_collection, geodesic_m, to_lonlat
 from .locate import Locator
+from .queries import QueryImage
 
 RECALL_M = (25, 50, 100)
 
 
 def query_windows(path: str | Path, window: int, count: int, seed: int = 0,
-                  max_masked: float = 0.0) -> list[tuple[np.ndarray, float, float]]:
-    """``count`` seeded random windows (image (w, w, 3), upper-left col, row) of a query map."""
-    rng = np.random.default_rng(seed)
-    out = []
-    with rasterio.open(path) as ds:
-        tries = 0
-        while len(out) < count and tries < 50 * count:
-            tries += 1
-            c, r = int(rng.integers(0, ds.width - window + 1)), int(rng.integers(0, ds.height - window + 1))
-            w = Window(c, r, window, window)
-            if (ds.read_masks(1, window=w) == 0).mean() > max_masked:
-                continue
-            out.append((ds.read((1, 2, 3), window=w).transpose(1, 2, 0), float(c), float(r)))
-    return out
+                  max_masked: float = 0.0) -> Iterator[QueryImage]:
+    """``count`` seeded random windows of ``window`` px of a query map, fully valid by default,
+    each as a georeferenced :class:`QueryImage`."""
+    with DistrictMap(path) as m:
+        got = RandomSampler(window=window, count=count, seed=seed, max_masked=max_masked).sample(m.valid_mask())
+        for r, c, img, _ in m.windows(got.positions, window):
+            yield QueryImage(img, m.gsd_m, f"{m.path.name}@{c},{r}", m.crs, m.window_transform(Window(c, r, window, window)))
 
 
 def summarize(errors: Sequence[float]) -> dict:
+    """Mean, median, 90th percentile and recalls of errors in metres."""
     e = np.asarray(errors, np.float64)
     if not len(e):
         return {"count": 0}
@@ -51,57 +51,70 @@ def summarize(errors: Sequence[float]) -> dict:
             **{f"recall_{m}m": float((e <= m).mean()) for m in RECALL_M}}
 
 
+@dataclass
+class DistrictErrors:
+    """Errors in metres of one district's queries."""
+
+    retrieval: list[float] = field(default_factory=list)
+    refined: list[float] = field(default_factory=list)
+    upper_left: list[float] = field(default_factory=list)
+    district_ok: list[bool] = field(default_factory=list)
+
+    def row(self, store: FeatureStore, refine: bool) -> dict:
+        row = {"retrieval": summarize(self.retrieval), "upper_left_error_m": summarize(self.upper_left),
+               "district_accuracy": float(np.mean(self.district_ok)) if self.district_ok else None,
+               "store_bytes_per_patch": store.bytes_per_patch, "store_patches": len(store)}
+        if refine:
+            row["refined"] = summarize(self.refined)
+        return row
+
+
+def _evaluate_district(loc: Locator, store: FeatureStore, query_map: str | Path, per_district: int, seed: int,
+                       refine: bool, features: list[dict], times: list[float]) -> DistrictErrors:
+    """Localize one district's query windows; appends their positions to ``features``."""
+    errs = DistrictErrors()
+    for q in query_windows(query_map, store.grid.window_px, per_district, seed):
+        t0 = time.perf_counter()
+        cands = loc.locate(q.rgb, q.gsd_m, heading_deg=0.0)
+        times.append(time.perf_counter() - t0)
+        best, top = cands[0], max(cands, key=lambda c: c.score)  # refined winner, retrieval's own
+        tlon, tlat = q.centre_lonlat()
+        errs.district_ok.append(best.district == store.district)
+        # a wrong district is simply far away: the geodesic distance says how far
+        errs.retrieval.append(float(geodesic_m(tlon, tlat, top.retrieved_lon, top.retrieved_lat)))
+        feat = loc.position(best, q, retrieval_error_m=errs.retrieval[-1], true_district=store.district)
+        errs.upper_left.append(feat["properties"]["upper_left_error_m"])
+        if refine:
+            errs.refined.append(feat["properties"]["error_m"])
+        features.append(feat)
+    return errs
+
+
 def evaluate_retrieval(pairs: Sequence[tuple[str | Path, str | Path]], backbone: Backbone, *, per_district: int = 20,
                        top_k: int = 5, refine: bool = True, seed: int = 0, classifier=None,
                        log: Callable[[str], None] | None = None) -> dict:
     """Evaluate (store, query map) pairs; returns per-district figures and the predictions as GeoJSON."""
-    from geotiles.patches import ground_m_per_px
-
     stores = [FeatureStore(s) for s, _ in pairs]
     res: dict = {"districts": {}, "top_k": top_k, "refine": refine, "per_district": per_district, "seed": seed,
                  "two_stage": classifier is not None}
-    features = []
-    all_ret, all_ref, times = [], [], []
+    features: list[dict] = []
+    times: list[float] = []
+    everything = DistrictErrors()
     # with a classifier, the district is chosen among every store; without, each query is
     # searched in its own district's store (the paper's second stage)
     shared = Locator(stores, backbone, classifier, top_k=top_k, refine=refine) if classifier is not None else None
     try:
         for (_, qpath), store in zip(pairs, stores):
             loc = shared or Locator([store], backbone, top_k=top_k, refine=refine)
-            g = store.grid
-            with rasterio.open(qpath) as ds:
-                gsd, crs, tr = ground_m_per_px(ds), ds.crs, ds.transform
-            e_ret, e_ref, e_ul, district_ok = [], [], [], []
-            for img, c, r in query_windows(qpath, g.window_px, per_district, seed):
-                tlon, tlat = (float(v) for v in to_lonlat(crs, *(tr @ (c + g.window_px / 2, r + g.window_px / 2))))
-                ulon, ulat = (float(v) for v in to_lonlat(crs, *(tr @ (c, r))))
-                t0 = time.perf_counter()
-                cands = loc.locate(img, gsd, heading_deg=0.0)
-                times.append(time.perf_counter() - t0)
-                best, top = cands[0], max(cands, key=lambda c: c.score)  # refined winner, retrieval's own
-                district_ok.append(best.district == store.district)
-                # a wrong district is simply far away: the geodesic distance says how far
-                e_ret.append(float(geodesic_m(tlon, tlat, top.retrieved_lon, top.retrieved_lat)))
-                err = float(geodesic_m(tlon, tlat, best.lon, best.lat))
-                bs = loc.stores[best.district]
-                plon, plat = to_lonlat(bs.meta["crs"], *(bs.transform @ (best.col, best.row)))
-                e_ul.append(float(geodesic_m(ulon, ulat, plon, plat)))
-                if refine:
-                    e_ref.append(err)
-                props = {**best.to_dict(), "true_lon": tlon, "true_lat": tlat, "error_m": err,
-                         "retrieval_error_m": e_ret[-1], "upper_left_error_m": e_ul[-1], "true_district": store.district}
-                features.append({"type": "Feature", "geometry": {"type": "Point", "coordinates": [best.lon, best.lat]},
-                                 "properties": props})
-            if shared is None:
-                loc.close()
-            row = {"retrieval": summarize(e_ret), "upper_left_px_error": summarize(e_ul),
-                   "district_accuracy": float(np.mean(district_ok)) if district_ok else None,
-                   "store_bytes_per_patch": store.bytes_per_patch, "store_patches": len(store)}
-            if refine:
-                row["refined"] = summarize(e_ref)
+            try:
+                errs = _evaluate_district(loc, store, qpath, per_district, seed, refine, features, times)
+            finally:
+                if shared is None:
+                    loc.close()
+            row = errs.row(store, refine)
             res["districts"][store.district] = row
-            all_ret += e_ret
-            all_ref += e_ref
+            everything.retrieval += errs.retrieval
+            everything.refined += errs.refined
             if log:
                 msg = f"{store.district}: retrieval median {row['retrieval'].get('median_m', float('nan')):.1f} m"
                 if refine:
@@ -110,7 +123,8 @@ def evaluate_retrieval(pairs: Sequence[tuple[str | Path, str | Path]], backbone:
     finally:
         if shared is not None:
             shared.close()
-    res["all"] = {"retrieval": summarize(all_ret), **({"refined": summarize(all_ref)} if refine else {})}
+    res["all"] = {"retrieval": summarize(everything.retrieval),
+                  **({"refined": summarize(everything.refined)} if refine else {})}
     res["seconds_per_query"] = float(np.mean(times)) if times else None
     res["store"] = {k: stores[0].meta[k] for k in ("tap", "window_px", "stride_px", "descriptor", "mode")}
     return {"results": res, "positions": feature_collection(features)}
@@ -143,16 +157,9 @@ def markdown_table(res: dict, title: str) -> str:
 def write_evaluation(r: dict, path: str | Path) -> Path:
     """Write :func:`evaluate_retrieval`'s output: ``path`` (JSON figures), the same name with
     ``.md`` (the table) and ``positions.geojson`` beside it, each atomically."""
-    import json
-
-    from geotiles.files import atomic_write_bytes
-
-    from .geo import write_geojson
-
     path = Path(path)
     res = r["results"]
     write_geojson(r["positions"], path.with_name("positions.geojson"), overwrite=True)
-    atomic_write_bytes(path.with_suffix(".md"),
-                       markdown_table(res, f"{res['store']['tap']}, {res['store']['window_px']} px").encode())
-    atomic_write_bytes(path, (json.dumps(res, indent=2) + "\n").encode())
+    atomic_write_text(path.with_suffix(".md"), markdown_table(res, f"{res['store']['tap']}, {res['store']['window_px']} px"))
+    atomic_write_text(path, json.dumps(res, indent=2) + "\n")
     return path

@@ -1,6 +1,6 @@
-"""Backbone feature maps over a whole district map, block by block (dense), or per patch.
+"""Backbone feature maps over a whole district map, block by block (dense), or per window.
 
-A store's patches are windows of ``window`` map pixels, each resized to ``input_px``
+A store's windows are ``window`` map pixels square, each resized to ``input_px``
 (224) as the paper did; the map is therefore scaled by ``s = input_px / window``. At
 a tap of output stride ``cell`` (16 for block4_pool, 32 for block5_pool), one feature
 cell covers ``cell / s`` map pixels and a window covers ``input_px / cell`` cells.
@@ -8,7 +8,7 @@ cell covers ``cell / s`` map pixels and a window covers ``input_px / cell`` cell
 ``dense``: the scaled map goes through the network in blocks of cells with a halo of
 context around each block (so block edges barely differ from one pass over the whole
 map), and every window's features are cut from the one feature map. Cost grows with
-the map's area, not with patches x patch area. ``patch``: one forward pass per window.
+the map's area, not with windows x window area. ``patch``: one forward pass per window.
 """
 
 from __future__ import annotations
@@ -17,16 +17,14 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-import rasterio
 import torch
-from rasterio.enums import Resampling
 from rasterio.windows import Window
 
-from .backbones import Backbone
+from geotiles.maps import DistrictMap
+from geotiles.samplers import GridSampler
 
-#: Output stride (input pixels per feature cell) of each VGG16 tap.
-TAP_STRIDE = {"block3_conv3": 4, "block3_pool": 8, "block4_conv3": 8, "block4_pool": 16, "layer14": 16,
-              "block5_conv3": 16, "block5_pool": 32, "layer18": 32, "head": 32}
+from .backbones import Backbone
+from .errors import StoreError
 
 
 @dataclass(frozen=True)
@@ -51,31 +49,32 @@ class Grid:
     def window_cells(self) -> int:
         return self.input_px // self.cell
 
+    def cells_of(self, m: DistrictMap) -> tuple[int, int]:
+        """(rows, cols) of whole feature cells the map holds."""
+        return int(m.height * self.scale) // self.cell, int(m.width * self.scale) // self.cell
 
-def read_scaled(ds: rasterio.io.DatasetReader, row: float, col: float, height: float, width: float,
-                out_shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """RGB (3, h, w) uint8 and validity (h, w) bool of a map window (map pixels, may extend
-    past the edges: outside is invalid), resampled to ``out_shape`` by area averaging."""
-    w = Window(col, row, width, height)
-    # boundless reads go through a VRT: much slower, so only where the window leaves the map
-    outside = col < 0 or row < 0 or col + width > ds.width or row + height > ds.height
-    rgb = ds.read((1, 2, 3), window=w, out_shape=(3, *out_shape), boundless=outside, fill_value=0,
-                  resampling=Resampling.average)
-    valid = ds.read_masks(1, window=w, out_shape=out_shape, boundless=outside, resampling=Resampling.nearest) > 0
-    return rgb, valid
+    def read(self, m: DistrictMap, row_cell: float, col_cell: float, rows: int, cols: int) -> np.ndarray:
+        """RGB (3, rows * cell, cols * cell) uint8 at network scale of a block of cells whose
+        upper-left cell is (row_cell, col_cell); it may reach past the map (black there)."""
+        c = self.cell_map_px
+        rgb, _ = m.read(Window(col_cell * c, row_cell * c, cols * c, rows * c), (rows * self.cell, cols * self.cell))
+        return rgb
 
 
-def cell_validity(ds: rasterio.io.DatasetReader, grid: Grid) -> np.ndarray:
-    """Share of valid (unmasked) map pixels in every feature cell (rows, cols)."""
-    rows = int(ds.height * grid.scale) // grid.cell
-    cols = int(ds.width * grid.scale) // grid.cell
-    c = grid.cell_map_px
-    m = ds.read_masks(1, window=Window(0, 0, cols * c, rows * c), out_shape=(rows, cols), boundless=True,
-                      resampling=Resampling.average)
-    return m.astype(np.float32) / 255.0
+def cell_validity(m: DistrictMap, grid: Grid) -> np.ndarray:
+    """Share of valid map pixels in every feature cell (rows, cols) float32."""
+    return m.valid_share(grid.cell_map_px, *grid.cells_of(m))
 
 
-def dense_features(backbone: Backbone, ds: rasterio.io.DatasetReader, grid: Grid, tap: str, *,
+def window_cells(m: DistrictMap, grid: Grid, stride_cells: int, max_masked: float) -> np.ndarray:
+    """Upper-left cells (N, 2) of every window on the cell grid with at most ``max_masked`` invalid."""
+    valid = cell_validity(m, grid)
+    if min(valid.shape) < grid.window_cells:
+        return np.zeros((0, 2), np.int64)
+    return GridSampler(window=grid.window_cells, stride=stride_cells, max_masked=max_masked).sample(valid).positions
+
+
+def dense_features(backbone: Backbone, m: DistrictMap, grid: Grid, tap: str, *,
                    block_cells: int = 40, halo_cells: int = 2,
                    progress: Callable[[int, int], None] | None = None) -> np.ndarray:
     """The feature map (C, rows, cols) float16 of a whole district map.
@@ -83,53 +82,35 @@ def dense_features(backbone: Backbone, ds: rasterio.io.DatasetReader, grid: Grid
     Cell (i, j) covers map pixels from ``(i, j) * grid.cell_map_px``. Computed in blocks of
     ``block_cells`` with ``halo_cells`` of context on every side, so memory stays bounded.
     """
-    rows = int(ds.height * grid.scale) // grid.cell
-    cols = int(ds.width * grid.scale) // grid.cell
+    rows, cols = grid.cells_of(m)
+    if rows < 1 or cols < 1:
+        raise StoreError(f"{m.path} is smaller than one feature cell ({grid.cell_map_px:.1f} px)")
     out: np.ndarray | None = None
-    c = grid.cell_map_px
     # equal blocks: a ragged last block would pay a whole halo for a sliver of map
     bh = -(-rows // -(-rows // block_cells))
     bw = -(-cols // -(-cols // block_cells))
     blocks = [(r0, c0) for r0 in range(0, rows, bh) for c0 in range(0, cols, bw)]
     for k, (r0, c0) in enumerate(blocks):
         r1, c1 = min(rows, r0 + bh), min(cols, c0 + bw)
-        h, w = r1 - r0 + 2 * halo_cells, c1 - c0 + 2 * halo_cells
-        rgb, _ = read_scaled(ds, (r0 - halo_cells) * c, (c0 - halo_cells) * c, h * c, w * c,
-                             (h * grid.cell, w * grid.cell))
+        rgb = grid.read(m, r0 - halo_cells, c0 - halo_cells, r1 - r0 + 2 * halo_cells, c1 - c0 + 2 * halo_cells)
         f = backbone.features(torch.from_numpy(rgb)[None], tap)[0].numpy()
         if out is None:
             out = np.zeros((f.shape[0], rows, cols), np.float16)
         out[:, r0:r1, c0:c1] = f[:, halo_cells:halo_cells + r1 - r0, halo_cells:halo_cells + c1 - c0]
         if progress:
             progress(k + 1, len(blocks))
-    if out is None:
-        raise ValueError("the map is smaller than one feature cell")
+    assert out is not None
     return out
 
 
-def window_positions(valid: np.ndarray, grid: Grid, stride_cells: int, max_masked: float) -> np.ndarray:
-    """Upper-left cells (N, 2) of every window on the cell grid with at most ``max_masked`` invalid."""
-    n = grid.window_cells
-    rows, cols = valid.shape
-    if rows < n or cols < n:
-        return np.zeros((0, 2), np.int64)
-    # window means of validity through a summed-area table
-    sat = np.pad(valid, ((1, 0), (1, 0))).cumsum(0).cumsum(1)
-    ii, jj = np.meshgrid(np.arange(0, rows - n + 1, stride_cells), np.arange(0, cols - n + 1, stride_cells),
-                         indexing="ij")
-    share = (sat[ii + n, jj + n] - sat[ii, jj + n] - sat[ii + n, jj] + sat[ii, jj]) / (n * n)
-    keep = share >= 1 - max_masked - 1e-6
-    return np.stack([ii[keep], jj[keep]], 1).astype(np.int64)
-
-
-def patch_features(backbone: Backbone, ds: rasterio.io.DatasetReader, grid: Grid, tap: str, cells: np.ndarray,
+def patch_features(backbone: Backbone, m: DistrictMap, grid: Grid, tap: str, cells: np.ndarray,
                    batch: int = 8, progress: Callable[[int, int], None] | None = None) -> np.ndarray:
-    """Feature maps (N, C, n, n) float16 of windows at upper-left ``cells``, one forward pass each (the paper's way)."""
-    c, n = grid.cell_map_px, grid.window_cells
+    """Feature maps (N, C, n, n) float16 of windows at upper-left ``cells``, one forward pass each
+    (the paper's way)."""
+    n = grid.window_cells
     out = []
     for i in range(0, len(cells), batch):
-        imgs = [read_scaled(ds, r * c, q * c, n * c, n * c, (grid.input_px, grid.input_px))[0]
-                for r, q in cells[i:i + batch]]
+        imgs = [grid.read(m, r, q, n, n) for r, q in cells[i:i + batch]]
         out.append(backbone.features(torch.from_numpy(np.stack(imgs)), tap).numpy().astype(np.float16))
         if progress:
             progress(min(i + batch, len(cells)), len(cells))

@@ -14,31 +14,42 @@ HDF5 layout (one store per district map)::
 
 Window ``k`` covers map pixels from ``cells[k] * cell_map_px`` for ``window_px``;
 ``stride_px`` is the requested stride rounded to whole feature cells.
+
+:func:`build_store` takes window features from one of two sources behind one interface
+(:class:`WindowFeatures`): :class:`DenseWindowFeatures` (one pass over the whole map) or
+:class:`PatchWindowFeatures` (one pass per window, the paper's way).
 """
 
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import h5py
 import numpy as np
 from affine import Affine
-from pyproj import Transformer
+
+from geotiles.errors import InvalidParameter
+from geotiles.files import atomic_output, check_output_path
+from geotiles.maps import DistrictMap
+from geotiles.samplers import MIN_WINDOW_PX
 
 from .backbones import Backbone, check_compatible
-from .descriptors import DESCRIPTORS, CompactCodec, box_pool, flat, pool_grid
-from .errors import PreprocessingMismatch, StoreError
-from .features import TAP_STRIDE, Grid, cell_validity, dense_features, patch_features, window_positions
+from .descriptors import CompactCodec, box_pool, flat, pool_grid
+from .errors import PreprocessingMismatch, StoreError, UnknownBackbone
+from .features import Grid, dense_features, patch_features, window_cells
+from .registry import DESCRIPTORS, FAISS_KINDS, STORE_MODES, TAP_STRIDE
 
 FORMAT = "dus-feature-store"
 VERSION = 1
-MODES = ("dense", "patch")
-FAISS_KINDS = ("flat", "ivf", "ivfpq")
+#: Windows whose codes train the compact descriptor's projections.
+CODEC_SAMPLE = 2000
+
+Progress = Callable[[str, int, int], None]
 
 
 @dataclass
@@ -57,126 +68,200 @@ class StoreSummary:
                 f"stride {self.stride_px:.1f} px, {self.seconds:.1f} s")
 
 
-def _grid(backbone: Backbone, tap: str, window: int, input_px: int) -> Grid:
-    if tap not in backbone.taps or tap not in TAP_STRIDE:
-        usable = sorted(t for t in backbone.taps if t in TAP_STRIDE)
-        raise StoreError(f"unknown layer {tap!r} for {backbone.name}: use one of {', '.join(usable)}")
-    g = Grid(window, input_px, TAP_STRIDE[tap])
-    if input_px % g.cell:
-        raise StoreError(f"input size {input_px} is not a multiple of the layer's stride {g.cell}")
-    return g
+@dataclass(frozen=True)
+class StoreOptions:
+    """How a store describes a map (see :func:`build_store`)."""
+
+    tap: str = "block4_pool"
+    window: int = 500
+    stride: int = 50
+    mode: str = "dense"
+    descriptor: str = "compact"
+    input_px: int = 224
+    dims: int = 256
+    cell_dims: int = 32
+    grid: int = 7
+    max_masked: float = 0.05
+    faiss_index: str | None = None
+
+    def check(self) -> None:
+        if self.mode not in STORE_MODES:
+            raise InvalidParameter(f"unknown mode {self.mode!r}: use {' or '.join(STORE_MODES)}")
+        if self.descriptor not in DESCRIPTORS:
+            raise InvalidParameter(f"unknown descriptor {self.descriptor!r}: use {' or '.join(DESCRIPTORS)}")
+        if self.faiss_index is not None and self.faiss_index not in FAISS_KINDS:
+            raise InvalidParameter(f"unknown FAISS index {self.faiss_index!r}: use {', '.join(FAISS_KINDS)}")
+        if self.window < MIN_WINDOW_PX or self.stride < 1:
+            raise InvalidParameter(f"window must be >= {MIN_WINDOW_PX} px and stride >= 1 px, "
+                                   f"got {self.window} and {self.stride}")
+
+    def grid_for(self, backbone: Backbone) -> Grid:
+        if self.tap not in backbone.taps or self.tap not in TAP_STRIDE:
+            usable = sorted(t for t in backbone.taps if t in TAP_STRIDE)
+            raise UnknownBackbone(f"unknown layer {self.tap!r} for {backbone.name}: use one of {', '.join(usable)}")
+        g = Grid(self.window, self.input_px, TAP_STRIDE[self.tap])
+        if self.input_px % g.cell:
+            raise StoreError(f"input size {self.input_px} is not a multiple of the layer's stride {g.cell}")
+        return g
+
+
+class WindowFeatures(Protocol):
+    """Where a store's window features come from."""
+
+    batch: int  # windows per step
+
+    def maps(self, idx: np.ndarray) -> np.ndarray:
+        """Whole feature maps (N, C, n, n) of windows ``idx``."""
+
+    def pooled(self, idx: np.ndarray) -> np.ndarray:
+        """Feature maps of windows ``idx`` average-pooled to the descriptor grid (N, C, g, g)."""
+
+
+class DenseWindowFeatures:
+    """Windows cut from one feature map of the whole district map (``dense`` mode)."""
+
+    batch = 256
+
+    def __init__(self, backbone: Backbone, m: DistrictMap, grid: Grid, tap: str, cells: np.ndarray, pool: int,
+                 progress: Progress | None = None) -> None:
+        self.cells, self.n, self.pool = cells, grid.window_cells, pool
+        self.fmap = dense_features(backbone, m, grid, tap,
+                                   progress=(lambda d, t: progress("dense pass (blocks)", d, t)) if progress else None)
+        self._boxed: np.ndarray | None = None
+
+    def maps(self, idx: np.ndarray) -> np.ndarray:
+        n = self.n
+        return np.stack([self.fmap[:, r:r + n, c:c + n] for r, c in self.cells[idx]])
+
+    def pooled(self, idx: np.ndarray) -> np.ndarray:
+        if self.n % self.pool:
+            raise StoreError(f"a window of {self.n} cells does not pool to a {self.pool} x {self.pool} grid")
+        k = self.n // self.pool
+        if self._boxed is None:  # one box filter at cell level: no window is ever stacked
+            self._boxed = box_pool(self.fmap, k)
+        steps = k * np.arange(self.pool)
+        r = self.cells[idx, 0][:, None, None] + steps[None, :, None]
+        c = self.cells[idx, 1][:, None, None] + steps[None, None, :]
+        return self._boxed[:, r, c].transpose(1, 0, 2, 3)  # (N, C, pool, pool)
+
+
+class PatchWindowFeatures:
+    """One forward pass per window (``patch`` mode, the paper's way)."""
+
+    batch = 32
+
+    def __init__(self, backbone: Backbone, m: DistrictMap, grid: Grid, tap: str, cells: np.ndarray,
+                 pool: int) -> None:
+        self.backbone, self.m, self.grid, self.tap, self.cells, self.pool = backbone, m, grid, tap, cells, pool
+
+    def maps(self, idx: np.ndarray) -> np.ndarray:
+        return patch_features(self.backbone, self.m, self.grid, self.tap, self.cells[idx])
+
+    def pooled(self, idx: np.ndarray) -> np.ndarray:
+        return pool_grid(self.maps(idx), self.pool)
 
 
 def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, *, tap: str = "block4_pool",
                 window: int = 500, stride: int = 50, mode: str = "dense", descriptor: str = "compact",
                 input_px: int = 224, dims: int = 256, cell_dims: int = 32, grid: int = 7, max_masked: float = 0.05,
                 faiss_index: str | None = None, district: str | None = None, overwrite: bool = False,
-                progress: Callable[[str, int, int], None] | None = None) -> StoreSummary:
-    """Describe every ``window`` px window of a district map at ``stride`` px and write a store."""
-    from geotiles.errors import InvalidParameter
-    from geotiles.files import check_output_path, temp_path
-    from geotiles.patches import ground_m_per_px, open_map
+                progress: Progress | None = None) -> StoreSummary:
+    """Describe every ``window`` px window of a district map at ``stride`` px and write a store.
 
+    ``district`` names it (default :attr:`geotiles.maps.DistrictMap.district_name`).
+    """
     t0 = time.perf_counter()
-    if mode not in MODES:
-        raise InvalidParameter(f"unknown mode {mode!r}: use {' or '.join(MODES)}")
-    if descriptor not in DESCRIPTORS:
-        raise InvalidParameter(f"unknown descriptor {descriptor!r}: use {' or '.join(DESCRIPTORS)}")
-    if faiss_index is not None and faiss_index not in FAISS_KINDS:
-        raise InvalidParameter(f"unknown FAISS index {faiss_index!r}: use {', '.join(FAISS_KINDS)}")
-    if window < 32 or stride < 1:
-        raise InvalidParameter(f"window must be >= 32 px and stride >= 1 px, got {window} and {stride}")
+    o = StoreOptions(tap, window, stride, mode, descriptor, input_px, dims, cell_dims, grid, max_masked, faiss_index)
+    o.check()
     out = check_output_path(output, overwrite)
-    g = _grid(backbone, tap, window, input_px)
+    g = o.grid_for(backbone)
     stride_cells = max(1, round(stride / g.cell_map_px))
-    with open_map(map_path) as ds:
-        valid = cell_validity(ds, g)
-        cells = window_positions(valid, g, stride_cells, max_masked)
+    with DistrictMap(map_path) as m:
+        cells = window_cells(m, g, stride_cells, max_masked)
         if not len(cells):
             raise StoreError(f"{map_path} holds no {window} px window with at most {max_masked:.0%} masked")
-        say = (lambda label: (lambda d, t: progress(label, d, t))) if progress else (lambda label: None)
-        n = g.window_cells
+        source: WindowFeatures
         if mode == "dense":
-            fmap = dense_features(backbone, ds, g, tap, progress=say("dense pass (blocks)"))
-
-            def window_maps(idx: np.ndarray) -> np.ndarray:
-                return np.stack([fmap[:, r:r + n, c:c + n] for r, c in cells[idx]])
-
-            if descriptor == "compact":
-                if n % grid:
-                    raise StoreError(f"a window of {n} cells does not pool to a {grid} x {grid} grid")
-                k = n // grid
-                boxed = box_pool(fmap, k)
-                steps = k * np.arange(grid)
-
-                def window_pooled(idx: np.ndarray) -> np.ndarray:
-                    r = cells[idx, 0][:, None, None] + steps[None, :, None]
-                    c = cells[idx, 1][:, None, None] + steps[None, None, :]
-                    return boxed[:, r, c].transpose(1, 0, 2, 3)  # (N, C, grid, grid)
+            source = DenseWindowFeatures(backbone, m, g, tap, cells, grid, progress)
         else:
-            def window_maps(idx: np.ndarray) -> np.ndarray:
-                return patch_features(backbone, ds, g, tap, cells[idx])
-
-        if mode != "dense" or descriptor != "compact":
-            def window_pooled(idx: np.ndarray) -> np.ndarray:
-                return pool_grid(window_maps(idx), grid)
-
-        codec, fitted = None, {}
-        batch = 256 if mode == "dense" else 32
-        rng = np.random.default_rng(0)
-        if descriptor == "compact":
-            sample = np.sort(rng.choice(len(cells), min(len(cells), 2000), replace=False))
-            # pooled batch by batch: 2,000 whole block4 windows would be 800 MB
-            pooled = np.concatenate([window_pooled(sample[i:i + batch]) for i in range(0, len(sample), batch)])
-            codec = CompactCodec.fit(pooled, cell_dims=cell_dims, dims=dims)
-            # the sample's codes now, so a per-patch build never runs the network twice on a window
-            fitted = dict(zip(sample.tolist(), codec.encode_pooled(pooled)))
-            del pooled
-        ul = cells.astype(np.float64) * g.cell_map_px
-        cx, cy = ds.transform @ (ul[:, 1] + window / 2, ul[:, 0] + window / 2)
-        lon, lat = Transformer.from_crs(ds.crs, "EPSG:4326", always_xy=True).transform(cx, cy)
-        meta = {"format": FORMAT, "version": VERSION, "district": district or Path(map_path).stem,
+            source = PatchWindowFeatures(backbone, m, g, tap, cells, grid)
+        codec, fitted = _fit_codec(source, len(cells), o) if descriptor == "compact" else (None, {})
+        ul = cells.astype(np.float64) * g.cell_map_px  # upper-left map px (row, col)
+        cx, cy = m.window_centre(ul[:, 1], ul[:, 0], window)
+        lon, lat = m.lonlat(ul[:, 1] + window / 2, ul[:, 0] + window / 2)
+        meta = {"format": FORMAT, "version": VERSION, "district": district or m.district_name,
                 "backbone": json.dumps(backbone.describe(), sort_keys=True), "tap": tap, "window_px": window,
                 "input_px": input_px, "cell": g.cell, "stride_cells": stride_cells,
                 "stride_px": stride_cells * g.cell_map_px, "mode": mode, "descriptor": descriptor,
-                "crs": ds.crs.to_wkt(), "transform": list(ds.transform.to_gdal()), "width": ds.width,
-                "height": ds.height, "ground_m_per_px": ground_m_per_px(ds), "map": str(Path(map_path).resolve())}
-        tmp = temp_path(out, ".h5")
-        try:
-            with h5py.File(tmp, "w") as h5:
-                dims_out = codec.dims if codec else int(np.prod(window_maps(np.arange(1)).shape[1:]))
-                dt = np.float16 if codec else np.float32
-                dset = h5.create_dataset("descriptors", (len(cells), dims_out), dt,
-                                         chunks=(min(len(cells), max(1, 2 ** 20 // dims_out)), dims_out))
-                for i in range(0, len(cells), batch):
-                    idx = np.arange(i, min(i + batch, len(cells)))
-                    if codec is None:
-                        dset[idx[0]:idx[-1] + 1] = flat(window_maps(idx))
-                    else:
-                        todo = np.array([j for j in idx if j not in fitted], np.int64)
-                        codes = dict(zip(todo.tolist(), codec.encode_pooled(window_pooled(todo)))) if len(todo) else {}
-                        dset[idx[0]:idx[-1] + 1] = np.stack([fitted[j] if j in fitted else codes[j] for j in idx.tolist()])
-                    if progress:
-                        progress("descriptors", idx[-1] + 1, len(cells))
-                h5["cells"] = cells.astype(np.int32)
-                h5["x"], h5["y"], h5["lon"], h5["lat"] = cx, cy, np.asarray(lon), np.asarray(lat)
-                if codec:
-                    grp = h5.create_group("codec")
-                    for k, v in codec.to_arrays().items():
-                        grp[k] = v
-                if faiss_index:
-                    h5["faiss"] = _faiss_bytes(dset[:].astype(np.float32), faiss_index, codec is not None)
-                    meta["faiss"] = faiss_index
-                meta["seconds"] = time.perf_counter() - t0
-                h5.attrs.update(meta)
-            os.replace(tmp, out)
-        finally:
-            tmp.unlink(missing_ok=True)
-    return StoreSummary(out, len(cells), dims_out, dims_out * np.dtype(dt).itemsize, time.perf_counter() - t0,
+                "crs": m.crs.to_wkt(), "transform": list(m.transform.to_gdal()), "width": m.width,
+                "height": m.height, "ground_m_per_px": m.gsd_m, "map": str(m.path.resolve())}
+        content = StoreContent(source, cells, codec, fitted, o, meta, np.stack([cx, cy, lon, lat]))
+        with atomic_output(out) as tmp:
+            dims_out, itemsize = _write_store(tmp, content, t0, progress)
+    return StoreSummary(out, len(cells), dims_out, dims_out * itemsize, time.perf_counter() - t0,
                         stride_cells * g.cell_map_px)
 
 
-def _faiss_bytes(x: np.ndarray, kind: str, inner_product: bool) -> np.ndarray:
+@dataclass
+class StoreContent:
+    """What goes into a store: its windows' features, cells and centres (x, y, lon, lat rows),
+    the compact codec and the codes already made while fitting it, and the attributes."""
+
+    source: WindowFeatures
+    cells: np.ndarray
+    codec: CompactCodec | None
+    fitted: dict[int, np.ndarray]
+    options: StoreOptions
+    meta: dict
+    centres: np.ndarray
+
+
+def _fit_codec(source: WindowFeatures, n: int, o: StoreOptions) -> tuple[CompactCodec, dict[int, np.ndarray]]:
+    """Learn the compact codec on a seeded sample of windows; returns it and the sample's codes
+    (so a per-window build never runs the network twice on a window)."""
+    rng = np.random.default_rng(0)
+    sample = np.sort(rng.choice(n, min(n, CODEC_SAMPLE), replace=False))
+    b = source.batch
+    # pooled batch by batch: 2,000 whole block4 windows would be 800 MB
+    pooled = np.concatenate([source.pooled(sample[i:i + b]) for i in range(0, len(sample), b)])
+    codec = CompactCodec.fit(pooled, cell_dims=o.cell_dims, dims=o.dims)
+    return codec, dict(zip(sample.tolist(), codec.encode_pooled(pooled)))
+
+
+def _write_store(path: Path, c: StoreContent, t0: float, progress: Progress | None) -> tuple[int, int]:
+    """Write every window's descriptor and record to a new HDF5 store; returns (dims, bytes per value)."""
+    source, codec, fitted, meta = c.source, c.codec, c.fitted, c.meta
+    n, b = len(c.cells), source.batch
+    with h5py.File(path, "w") as h5:
+        dims = codec.dims if codec else int(np.prod(source.maps(np.arange(1)).shape[1:]))
+        dt = np.float16 if codec else np.float32
+        dset = h5.create_dataset("descriptors", (n, dims), dt, chunks=(min(n, max(1, 2 ** 20 // dims)), dims))
+        for i in range(0, n, b):
+            idx = np.arange(i, min(i + b, n))
+            if codec is None:
+                dset[i:idx[-1] + 1] = flat(source.maps(idx))
+            else:
+                todo = np.array([j for j in idx if j not in fitted], np.int64)
+                codes = dict(zip(todo.tolist(), codec.encode_pooled(source.pooled(todo)))) if len(todo) else {}
+                dset[i:idx[-1] + 1] = np.stack([fitted[j] if j in fitted else codes[j] for j in idx.tolist()])
+            if progress:
+                progress("descriptors", idx[-1] + 1, n)
+        h5["cells"] = c.cells.astype(np.int32)
+        h5["x"], h5["y"], h5["lon"], h5["lat"] = c.centres
+        if codec:
+            grp = h5.create_group("codec")
+            for k, v in codec.to_arrays().items():
+                grp[k] = v
+        if c.options.faiss_index:
+            h5["faiss"] = faiss_index_bytes(dset[:].astype(np.float32), c.options.faiss_index, codec is not None)
+            meta["faiss"] = c.options.faiss_index
+        meta["seconds"] = time.perf_counter() - t0
+        h5.attrs.update(meta)
+    return dims, np.dtype(dt).itemsize
+
+
+def faiss_index_bytes(x: np.ndarray, kind: str, inner_product: bool) -> np.ndarray:
+    """A FAISS index (``flat``, ``ivf`` or ``ivfpq``; flat below 1,000 vectors) of ``x``, serialised."""
     import faiss
 
     d = x.shape[1]

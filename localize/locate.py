@@ -16,26 +16,21 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import rasterio
 import torch
+
+from geotiles.geodesy import footprint, geodesic_m, point_feature, to_lonlat
+from geotiles.maps import DistrictMap
 
 from .backbones import Backbone
 from .errors import QueryError, StoreError
 from .featurestore import FeatureStore
-from .geo import footprint, to_lonlat
+from .queries import QueryImage
 from .refine import REFINE_STRIDE, REFINE_TAP, query_map, refine
 
 #: The fine registration runs at this multiple of the store's network scale, on this central
 #: share of the query.
 FINE = 2
 FINE_CENTRE = 0.6
-
-
-def gsd_from_camera(altitude_m: float, fov_deg: float, width_px: int) -> float:
-    """Ground metres per pixel of a nadir camera: footprint 2 h tan(fov / 2) over the image width."""
-    if not altitude_m > 0 or not 0 < fov_deg < 180:
-        raise QueryError(f"altitude must be > 0 m and field of view in (0, 180) degrees, got {altitude_m}, {fov_deg}")
-    return 2 * altitude_m * math.tan(math.radians(fov_deg) / 2) / width_px
 
 
 @dataclass
@@ -120,7 +115,7 @@ class Locator:
         self.stores = {s.district: s for s in stores}
         self.backbone, self.classifier = backbone, classifier
         self.top_k, self.refine, self.unsure, self.margin_px = top_k, refine, unsure, margin_px
-        self._maps: dict[str, rasterio.io.DatasetReader] = {}
+        self._maps: dict[str, DistrictMap] = {}
         self._cls_backbone = classifier.backbone() if classifier is not None else None
 
     def close(self) -> None:
@@ -138,22 +133,19 @@ class Locator:
         """The districts to search: the classifier's best (two when its best is under ``unsure``)."""
         if self.classifier is None:
             return [(d, None) for d in self.stores]
-        import torch
-
-        x = cv2.resize(image, (224, 224), interpolation=cv2.INTER_AREA)
-        p = self.classifier.predict_images(torch.from_numpy(x.transpose(2, 0, 1).copy())[None], self._cls_backbone)[0]
+        p = self.classifier.predict_image(image, self._cls_backbone)
         order = [int(k) for k in np.argsort(-p) if self.classifier.classes[int(k)] in self.stores]
         if not order:
             raise StoreError(f"no store for any district the model knows ({self.classifier.classes})")
         keep = order[:1] if p[order[0]] >= self.unsure else order[:2]
         return [(self.classifier.classes[k], float(p[k])) for k in keep]
 
-    def _map(self, store: FeatureStore) -> rasterio.io.DatasetReader:
+    def _map(self, store: FeatureStore) -> DistrictMap:
         if store.district not in self._maps:
             path = Path(store.meta["map"])
             if not path.is_file():
                 raise StoreError(f"refinement needs the store's reference map {path}, which is gone")
-            self._maps[store.district] = rasterio.open(path)
+            self._maps[store.district] = DistrictMap(path)
         return self._maps[store.district]
 
     def locate(self, image: np.ndarray, gsd_m: float, heading_deg: float | None = None) -> list[Candidate]:
@@ -198,7 +190,7 @@ class Locator:
         g = store.grid
         margin = self.margin_px if self.margin_px is not None else max(1.5 * float(store.meta["stride_px"]),
                                                                        0.1 * g.window_px)
-        ds = self._map(store)
+        ref = self._map(store)
         qmaps: dict[tuple[float, bool], torch.Tensor] = {}
         size = FINE * g.input_px
         inner = int(FINE_CENTRE * size) // REFINE_STRIDE * REFINE_STRIDE
@@ -214,12 +206,12 @@ class Locator:
             return qmaps[(hd, fine)]
 
         for c in cands:
-            r = refine(self.backbone, ds, qmap(c.heading_deg, False), c.col, c.row, g.scale, margin)
+            r = refine(self.backbone, ref, qmap(c.heading_deg, False), c.col, c.row, g.scale, margin)
             self._move(store, c, r.col, r.row)
             c.refine_score, c.refined = r.score, True
         best = max(cands, key=lambda c: c.refine_score)
         d = off / (FINE * g.scale)  # the same offset in map px
-        r = refine(self.backbone, ds, qmap(best.heading_deg, True), best.col + d, best.row + d, FINE * g.scale,
+        r = refine(self.backbone, ref, qmap(best.heading_deg, True), best.col + d, best.row + d, FINE * g.scale,
                    2 * REFINE_STRIDE / g.scale)
         self._move(store, best, r.col - d, r.row - d)
 
@@ -235,6 +227,24 @@ class Locator:
         """The candidate's ground polygon (lon/lat)."""
         s = self.stores[c.district]
         return footprint(s.meta["crs"], s.transform, c.col, c.row, s.grid.window_px, c.heading_deg)
+
+    def upper_left_error_m(self, c: Candidate, query: QueryImage) -> float:
+        """The paper's error: metres between the true and the predicted upper-left corner of the
+        store's window (the centred part of a north-up georeferenced query that the window covers)."""
+        s = self.stores[c.district]
+        tlon, tlat = query.centred_upper_left_lonlat(s.grid.window_px * float(s.meta["ground_m_per_px"]))
+        plon, plat = to_lonlat(s.meta["crs"], *(s.transform @ (c.col, c.row)))
+        return float(geodesic_m(tlon, tlat, plon, plat))
+
+    def position(self, c: Candidate, query: QueryImage, **extra) -> dict:
+        """A GeoJSON Point feature of the candidate, with the query's truth and errors in metres
+        (geodesic) when it is georeferenced, and ``extra`` properties."""
+        props = {**c.to_dict(), "gsd_m": query.gsd_m, **extra}
+        if query.georeferenced:
+            tlon, tlat = query.centre_lonlat()
+            props.update(true_lon=tlon, true_lat=tlat, error_m=float(geodesic_m(tlon, tlat, c.lon, c.lat)),
+                         upper_left_error_m=self.upper_left_error_m(c, query))
+        return point_feature(c.lon, c.lat, props)
 
 
 def _tensor(views: np.ndarray):

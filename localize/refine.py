@@ -13,12 +13,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import rasterio
 import torch
+from rasterio.windows import Window
 from torch.nn import functional as F
 
+from geotiles.maps import DistrictMap
+
 from .backbones import Backbone
-from .features import read_scaled
 
 REFINE_TAP = "block3_conv3"
 REFINE_STRIDE = 4
@@ -50,7 +51,7 @@ def query_map(backbone: Backbone, query: np.ndarray) -> torch.Tensor:
 
 
 @torch.no_grad()
-def refine(backbone: Backbone, ds: rasterio.io.DatasetReader, qmap: torch.Tensor, col: float, row: float,
+def refine(backbone: Backbone, ref: DistrictMap, qmap: torch.Tensor, col: float, row: float,
            scale: float, margin_px: float) -> Refinement:
     """Register the query map ``qmap`` around the window at upper-left (``col``, ``row``) map px.
 
@@ -62,9 +63,9 @@ def refine(backbone: Backbone, ds: rasterio.io.DatasetReader, qmap: torch.Tensor
     h, w = qmap.shape[1:]
     r0, c0 = row - m * cell, col - m * cell
     size = (h + 2 * m) * REFINE_STRIDE, (w + 2 * m) * REFINE_STRIDE
-    rgb, valid = read_scaled(ds, r0, c0, size[0] / scale, size[1] / scale, size)
-    ref = _normalised(backbone.features(torch.from_numpy(rgb)[None], REFINE_TAP)[0])
-    score = F.conv2d(ref[None], qmap[None])[0, 0] / (h * w)  # (2m + 1, 2m + 1) mean cosine
+    rgb, valid = ref.read(Window(c0, r0, size[1] / scale, size[0] / scale), size)
+    rmap = _normalised(backbone.features(torch.from_numpy(rgb)[None], REFINE_TAP)[0])
+    score = F.conv2d(rmap[None], qmap[None])[0, 0] / (h * w)  # (2m + 1, 2m + 1) mean cosine
     # offsets whose window reaches masked (outside) pixels cannot be the answer
     ok = torch.from_numpy(valid.astype(np.float32))[None, None]
     cover = F.avg_pool2d(ok, REFINE_STRIDE)[0, 0]

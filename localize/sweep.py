@@ -13,6 +13,8 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from geotiles.files import atomic_output, atomic_write_text
+
 from .backbones import Backbone
 from .classifier import evaluate_classifier, train_classifier
 
@@ -45,7 +47,7 @@ def sweep(reference_maps: Sequence[str | Path], query_maps: Sequence[str | Path]
             log(f"window {w} px: {m['accuracy']:.1%} on {te.patches} query patches ({rows[-1]['seconds']} s)")
     result = {"backbone": backbone.describe(), "fine_tuned": fine_tune, "views": views, "seed": seed,
               "protocol": "train on the reference maps, test on jittered windows of the query maps", "rows": rows}
-    (out / "sweep.json").write_text(json.dumps(result, indent=2) + "\n")
+    atomic_write_text(out / "sweep.json", json.dumps(result, indent=2) + "\n")
     plot_sweep([result], out / "sweep.png")
     return result
 
@@ -70,5 +72,6 @@ def plot_sweep(results: Sequence[dict], path: str | Path, title: str = "") -> No
     ax.legend()
     ax.set_title(title or "district classification against window size")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)

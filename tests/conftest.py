@@ -1,18 +1,20 @@
-"""Shared fixtures: loopback tile servers, generated tiles, the shared real data."""
+"""Shared fixtures and helpers: the ``dus`` runner, loopback tile servers, generated maps and
+tiles, the shared real data."""
 
 from __future__ import annotations
 
-import os
 import threading
 from pathlib import Path
 
 import mercantile
 import numpy as np
 import pytest
+import rasterio
+from affine import Affine
 
 from geotiles.imaging import encode_png
-from geotiles.server import TileServer
-from geotiles.tilemath import ORIGIN_SHIFT, mercator_resolution
+from geotiles.server import Reply, TileServer
+from geotiles.sources import pattern_rgb
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
@@ -31,27 +33,18 @@ def shared_data() -> Path:
     return SHARED
 
 
-def pattern_rgb(tile: mercantile.Tile, size: int = 256) -> np.ndarray:
-    """A tile whose every pixel encodes its own global pixel column and row.
+@pytest.fixture
+def run_dus(capsys):
+    """Run the ``dus`` console script in-process: ``code, out, err = run_dus([...])`` (err stripped)."""
+    from catalog.cli import main
 
-    R = column mod 251, G = row mod 241, B = (column // 251 + 3 * (row // 241)) mod 256:
-    a pixel read back from any mosaic says exactly where it came from.
-    """
-    cols = tile.x * size + np.arange(size)
-    rows = tile.y * size + np.arange(size)
-    C, R = np.meshgrid(cols, rows)
-    return np.stack([C % 251, R % 241, (C // 251 + 3 * (R // 241)) % 256], -1).astype(np.uint8)
+    def run(args) -> tuple[int, str, str]:
+        with pytest.raises(SystemExit) as exc:
+            main([str(a) for a in args])
+        cap = capsys.readouterr()
+        return exc.value.code, cap.out, cap.err.strip()
 
-
-def expected_pattern(transform, width: int, height: int, zoom: int, size: int = 256) -> np.ndarray:
-    """The pattern a correctly georeferenced EPSG:3857 raster must hold (pixel centres)."""
-    res = mercator_resolution(zoom, size)
-    xs = transform.c + (np.arange(width) + 0.5) * transform.a
-    ys = transform.f + (np.arange(height) + 0.5) * transform.e
-    C = np.floor((xs + ORIGIN_SHIFT) / res).astype(np.int64)
-    R = np.floor((ORIGIN_SHIFT - ys) / res).astype(np.int64)
-    C, R = np.meshgrid(C, R)
-    return np.stack([C % 251, R % 241, (C // 251 + 3 * (R // 241)) % 256], 0).astype(np.uint8)
+    return run
 
 
 class RecordingSource:
@@ -60,12 +53,9 @@ class RecordingSource:
     def __init__(self, missing=(), empty=(), no_content=()) -> None:
         self.missing, self.empty, self.no_content = set(missing), set(empty), set(no_content)
         self.requests: list[mercantile.Tile] = []
-        self.user_agents: list[str] = []
         self.lock = threading.Lock()
 
     def __call__(self, tile: mercantile.Tile):
-        from geotiles.server import Reply
-
         with self.lock:
             self.requests.append(tile)
         if tile in self.missing:
@@ -97,4 +87,60 @@ def leftovers(folder: Path) -> list[str]:
     return sorted(p.name for p in Path(folder).iterdir() if p.name.startswith(".") or p.suffix == ".tmp")
 
 
-os.environ.setdefault("PYTHONHASHSEED", "0")
+#: The four ways a GeoTIFF marks invalid pixels (see geotiles.maps.MASK_KINDS).
+MASK_KINDS = ("none", "nodata", "alpha", "internal")
+
+
+def make_map(path, width, height, seed=0, crs="EPSG:3857", origin=(3_490_000.0, 3_510_000.0), res=1.19,
+             hole=None, mask="internal", data=None):
+    """A random RGB GeoTIFF; ``hole`` (r0, r1, c0, c1) is invalid, marked the ``mask`` way:
+    ``internal`` (a mask band), ``alpha`` (a fourth band), ``nodata`` (0 in every band), or
+    ``none`` (no mask at all: the hole is just black)."""
+    rng = np.random.default_rng(seed)
+    if data is None:
+        data = rng.integers(1, 255, (3, height, width), dtype=np.uint8)
+    data = data.copy()
+    valid = np.ones((height, width), bool)
+    if hole:
+        r0, r1, c0, c1 = hole
+        valid[r0:r1, c0:c1] = False
+        data[:, ~valid] = 0
+    profile = dict(driver="GTiff", width=width, height=height, count=3, dtype="uint8", crs=crs,
+                   transform=Affine(res, 0, origin[0], 0, -res, origin[1]), tiled=True, blockxsize=128,
+                   blockysize=128)
+    if mask == "alpha":
+        profile.update(count=4, photometric="RGB", alpha="YES")
+    elif mask == "nodata":
+        profile.update(nodata=0)
+    with rasterio.Env(GDAL_TIFF_INTERNAL_MASK=True):
+        with rasterio.open(path, "w", **profile) as ds:
+            ds.write(data, (1, 2, 3))
+            if mask == "alpha":
+                ds.write(valid.astype(np.uint8) * 255, 4)
+            elif mask == "internal":
+                ds.write_mask(valid.astype(np.uint8) * 255)
+    return path
+
+
+def gdal_tms_xml(url: str, zoom: int, bands: int = 3) -> str:
+    """A GDAL WMS-driver service description for an XYZ server."""
+    half = 20037508.342789244
+    return f"""<GDAL_WMS>
+  <Service name="TMS"><ServerUrl>{url}</ServerUrl></Service>
+  <DataWindow>
+    <UpperLeftX>{-half}</UpperLeftX><UpperLeftY>{half}</UpperLeftY>
+    <LowerRightX>{half}</LowerRightX><LowerRightY>{-half}</LowerRightY>
+    <TileLevel>{zoom}</TileLevel><TileCountX>1</TileCountX><TileCountY>1</TileCountY><YOrigin>top</YOrigin>
+  </DataWindow>
+  <Projection>EPSG:3857</Projection><BlockSizeX>256</BlockSizeX><BlockSizeY>256</BlockSizeY>
+  <BandsCount>{bands}</BandsCount><ZeroBlockHttpCodes>204,404</ZeroBlockHttpCodes><MaxConnections>4</MaxConnections>
+</GDAL_WMS>"""
+
+
+def pyramid_bbox(root, zoom):
+    """The lon/lat bbox of every tile a pyramid folder holds at ``zoom``, and the tiles."""
+    tiles = [mercantile.Tile(int(p.parent.name), int(p.stem), zoom) for p in (root / str(zoom)).glob("*/*.png")]
+    bounds = [mercantile.bounds(t) for t in tiles]
+    eps = 1e-9  # keep the box strictly inside the outer tiles' edges
+    return (min(b.west for b in bounds) + eps, min(b.south for b in bounds) + eps,
+            max(b.east for b in bounds) - eps, max(b.north for b in bounds) - eps), tiles

@@ -14,17 +14,9 @@ import rasterio
 from conftest import RecordingSource, leftovers
 
 from catalog.build import build
-from catalog.cli import main as dus_main
-from catalog.errors import DistrictNotFound, InvalidSlug, UnknownPreset
+from catalog.errors import DistrictNotFound, InvalidSlug, UnknownPreset, UnknownStage
 from catalog.store import DistrictCatalog, check_slug
 from geotiles.files import sha256_file
-
-
-def run_dus(capsys, args):
-    with pytest.raises(SystemExit) as exc:
-        dus_main(args)
-    cap = capsys.readouterr()
-    return exc.value.code, cap.out, cap.err.strip()
 
 
 def test_round_trip_and_validation(tmp_path):
@@ -39,15 +31,23 @@ def test_round_trip_and_validation(tmp_path):
     assert doc["type"] == "Feature" and doc["geometry"]["type"] == "Polygon"
 
 
+#: The paper's Table 1: district sizes at zoom 17, width x height in pixels.
+TABLE1 = {"sheikh-zayed": (4413, 7917), "nasr-city": (3328, 4096), "heliopolis": (3328, 2304),
+          "fatimid-cairo": (1024, 1280), "manshiet-naser": (1792, 1792), "al-khsus": (2819, 2048),
+          "fifth-settlement": (4096, 4352)}
+
+
 def test_cairo7_preset_matches_table1(tmp_path):
     cat = DistrictCatalog.init(tmp_path / "c", "cairo7")
     d = cat.district("sheikh-zayed")
     assert d.providers == {"reference": "google", "query": "bing"}
     import mercantile
 
-    x0, y0 = mercantile.xy(d.bbox[0], d.bbox[1])
-    x1, y1 = mercantile.xy(d.bbox[2], d.bbox[3])
-    assert round((x1 - x0) / 1.194328566955879) == 4413 and round((y1 - y0) / 1.194328566955879) == 7917
+    for slug, (w, h) in TABLE1.items():
+        d = cat.district(slug)
+        x0, y0 = mercantile.xy(d.bbox[0], d.bbox[1])
+        x1, y1 = mercantile.xy(d.bbox[2], d.bbox[3])
+        assert (round((x1 - x0) / 1.194328566955879), round((y1 - y0) / 1.194328566955879)) == (w, h), slug
     assert [x.name for x in cat.districts()] == ["Sheikh Zayed City", "Nasr City", "Heliopolis", "Fatimid Cairo",
                                                  "Manshiet Naser", "Al-Khsus", "5th Settlement"]
 
@@ -121,7 +121,7 @@ def test_interrupted_build_resumes(tmp_path, serve):
                                                     [lon, 30.06], [lon, 30.04]]]}
         cat.add_district(f"d{i}", f"D{i}", geom, {"reference": srv.template()}, 16)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "catalog", "build", str(root), "--jobs", "1"],
+    proc = subprocess.Popen([sys.executable, "-m", "catalog", "build", "-c", str(root), "--jobs", "1"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
     deadline = time.time() + 60
     while time.time() < deadline and not (root / "d0" / "reference.tif").exists():
@@ -138,15 +138,15 @@ def test_interrupted_build_resumes(tmp_path, serve):
     assert len(rep.built) == 4 - len(done) and len(rep.skipped) == len(done)
 
 
-def test_cli_catalog_commands(tmp_path, capsys):
+def test_cli_catalog_commands(tmp_path, run_dus):
     root = tmp_path / "c"
-    code, out, _ = run_dus(capsys, ["catalog", "init", str(root), "--preset", "synthetic7", "--size", "512"])
+    code, out, _ = run_dus(["catalog", "init", "-c", str(root), "--preset", "synthetic7", "--size", "512"])
     assert code == 0 and "7 districts" in out
-    code, out, _ = run_dus(capsys, ["catalog", "list", "-c", str(root)])
+    code, out, _ = run_dus(["catalog", "list", "-c", str(root)])
     assert code == 0 and len(out.strip().splitlines()) == 7 and out.startswith("sheikh-zayed")
-    code, out, _ = run_dus(capsys, ["catalog", "show", "nasr-city", "-c", str(root)])
+    code, out, _ = run_dus(["catalog", "show", "nasr-city", "-c", str(root)])
     assert code == 0 and json.loads(out)["style"] == "grid"
-    code, out, _ = run_dus(capsys, ["catalog", "add", "giza", "-c", str(root), "--bbox", "31.1", "29.97", "31.14", "30.0",
+    code, out, _ = run_dus(["catalog", "add", "giza", "-c", str(root), "--bbox", "31.1", "29.97", "31.14", "30.0",
                                     "--reference", "esri", "--query", "bing", "--name", "Giza"])
     assert code == 0 and DistrictCatalog.open(root).district("giza").name == "Giza"
 
@@ -154,22 +154,23 @@ def test_cli_catalog_commands(tmp_path, capsys):
 @pytest.mark.parametrize(
     "args, needle",
     [
-        (["catalog", "init", "{tmp}/x", "--preset", "paris9"], "unknown preset"),
+        (["catalog", "init", "-c", "{tmp}/x", "--preset", "paris9"], "paris9"),
         (["catalog", "show", "../etc", "-c", "{tmp}/c"], "bad slug"),
         (["catalog", "show", "nowhere", "-c", "{tmp}/c"], "no district"),
         (["catalog", "list", "-c", "{tmp}/missing"], "no catalog"),
         (["catalog", "add", "a/b", "-c", "{tmp}/c", "--bbox", "0", "0", "1", "1", "--reference", "esri", "--query", "bing"], "bad slug"),
         (["catalog", "add", "line", "-c", "{tmp}/c", "--geojson", "{tmp}/line.geojson", "--reference", "esri", "--query", "bing"], "Polygon"),
         (["catalog", "add", "bad", "-c", "{tmp}/c", "--geojson", "{tmp}/broken.geojson", "--reference", "esri", "--query", "bing"], "not valid JSON"),
-        (["build", "{tmp}/missing"], "no catalog"),
+        (["build", "-c", "{tmp}/missing"], "no catalog"),
+        (["build", "-c", "{tmp}/c", "--stage", "painting"], "painting"),
     ],
 )
-def test_cli_bad_input(tmp_path, capsys, args, needle):
+def test_cli_bad_input(tmp_path, run_dus, args, needle):
     DistrictCatalog.init(tmp_path / "c", "synthetic7", size_px=512)
     (tmp_path / "line.geojson").write_text(json.dumps({"type": "LineString", "coordinates": [[0, 0], [1, 1]]}))
     (tmp_path / "broken.geojson").write_text("{not json")
     before = sorted(p.name for p in tmp_path.rglob("*"))
-    code, _, err = run_dus(capsys, [a.replace("{tmp}", str(tmp_path)) for a in args])
+    code, _, err = run_dus([a.replace("{tmp}", str(tmp_path)) for a in args])
     assert code == 2 and needle in err and len(err.splitlines()) == 1, err
     assert sorted(p.name for p in tmp_path.rglob("*")) == before
 
@@ -180,3 +181,5 @@ def test_python_errors_are_typed(tmp_path):
     cat = DistrictCatalog.init(tmp_path / "c", "synthetic7", size_px=512)
     with pytest.raises(DistrictNotFound):
         cat.district("atlantis")
+    with pytest.raises(UnknownStage):
+        build(tmp_path / "c", stages=["painting"])

@@ -9,7 +9,6 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from test_catalog import run_dus
 
 from catalog.build import build
 from catalog.store import DistrictCatalog
@@ -29,7 +28,7 @@ def city(tmp_path_factory):
     return root
 
 
-def test_build_classifier_stage(city, tmp_path, capsys):
+def test_build_classifier_stage(city, tmp_path, run_dus):
     rep = build(city, stages=["classifier"], backbone="efficientnet-lite0")
     assert rep.built == ["catalog/classifier"]
     cat = DistrictCatalog.open(city)
@@ -51,7 +50,7 @@ def test_build_classifier_stage(city, tmp_path, capsys):
         img = h5["patches"][0]
     png = tmp_path / "q.png"
     cv2.imwrite(str(png), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-    code, out, err = run_dus(capsys, ["classify", "--model", str(art.path), str(png)])
+    code, out, err = run_dus(["classify", "--model", str(art.path), str(png)])
     assert code == 0, err
     line = json.loads(out)
     assert set(line["probabilities"]) == set(cat.slugs())
@@ -59,9 +58,9 @@ def test_build_classifier_stage(city, tmp_path, capsys):
     assert abs(sum(line["probabilities"].values()) - 1) < 1e-4
 
 
-def test_sweep_writes_table_and_figure(city, tmp_path, capsys):
+def test_sweep_writes_table_and_figure(city, tmp_path, run_dus):
     out = tmp_path / "sweep"
-    code, stdout, err = run_dus(capsys, ["sweep", "-c", str(city), "--windows", "200,300", "--out", str(out),
+    code, stdout, err = run_dus(["sweep", "-c", str(city), "--windows", "200,300", "--out-dir", str(out),
                                          "--backbone", "efficientnet-lite0", "--train-per-district", "8",
                                          "--test-per-district", "6", "-q"])
     assert code == 0, err
@@ -77,8 +76,8 @@ def test_sweep_writes_table_and_figure(city, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("windows", ["", "10,20", "a,b"])
-def test_sweep_bad_windows(city, tmp_path, capsys, windows):
-    code, _, err = run_dus(capsys, ["sweep", "-c", str(city), "--windows", windows, "--out", str(tmp_path / "s")])
+def test_sweep_bad_windows(city, tmp_path, run_dus, windows):
+    code, _, err = run_dus(["sweep", "-c", str(city), "--windows", windows, "--out-dir", str(tmp_path / "s")])
     assert code == 2 and "Traceback" not in err
 
 
@@ -110,10 +109,10 @@ def test_fine_tune_last_block(city, tmp_path):
         train_classifier(load_backbone("efficientnet-lite0"), tr.path, views=0, epochs=5, fine_tune=True)
 
 
-def test_cli_fine_tune_needs_vgg16(city, tmp_path, capsys):
+def test_cli_fine_tune_needs_vgg16(city, tmp_path, run_dus):
     patches = DistrictCatalog.open(city).district("heliopolis").artefacts["reference-patches"].path
     out = tmp_path / "m.pt"
-    code, _, err = run_dus(capsys, ["train", "--patches", str(patches), "-o", str(out), "--backbone",
+    code, _, err = run_dus(["train", "--patches", str(patches), "-o", str(out), "--backbone",
                                     "efficientnet-lite0", "--fine-tune", "-q"])
     assert code == 2 and "VGG16" in err and err.count("\n") == 0
     assert not out.exists() and not out.with_suffix(".json").exists()

@@ -10,15 +10,15 @@ import mercantile
 import numpy as np
 import pytest
 import rasterio
-from conftest import RecordingSource, expected_pattern, leftovers, pattern_rgb
+from conftest import RecordingSource, gdal_tms_xml, leftovers
 from shapely.geometry import box as shapely_box
 from shapely.geometry import mapping
 
-from catalog.cli import main as dus_main
 from geotiles import fetch
 from geotiles.downloader import DownloadOptions
 from geotiles.imaging import encode_jpeg, encode_png
 from geotiles.server import Reply
+from geotiles.sources import expected_pattern, pattern_rgb
 from geotiles.tilemath import LngLatBbox, tile_range
 
 BBOX = (31.30, 30.04, 31.33, 30.06)  # about 2.9 x 2.2 km in Cairo
@@ -183,7 +183,7 @@ def test_geojson_area_masks_outside_pixels(tmp_path, serve):
 
 def test_reproject_to_utm_in_true_metres(tmp_path, serve):
     srv = serve(RecordingSource())
-    s = fetch(srv.template(), tmp_path / "u.tif", bbox=BBOX, resolution=5.0, crs="EPSG:32636", options=opts(tmp_path))
+    s = fetch(srv.template(), tmp_path / "u.tif", bbox=BBOX, gsd_m=5.0, crs="EPSG:32636", options=opts(tmp_path))
     with rasterio.open(s.path) as ds:
         assert ds.crs.to_epsg() == 32636
         assert ds.res == pytest.approx((5.0, 5.0))
@@ -221,29 +221,7 @@ def test_gdal_wms_driver_reads_the_same(tmp_path, serve):
         assert (theirs == ours.read()).all()
 
 
-def gdal_tms_xml(url: str, zoom: int, bands: int = 3) -> str:
-    """A GDAL WMS-driver service description for an XYZ server."""
-    half = 20037508.342789244
-    return f"""<GDAL_WMS>
-  <Service name="TMS"><ServerUrl>{url}</ServerUrl></Service>
-  <DataWindow>
-    <UpperLeftX>{-half}</UpperLeftX><UpperLeftY>{half}</UpperLeftY>
-    <LowerRightX>{half}</LowerRightX><LowerRightY>{-half}</LowerRightY>
-    <TileLevel>{zoom}</TileLevel><TileCountX>1</TileCountX><TileCountY>1</TileCountY><YOrigin>top</YOrigin>
-  </DataWindow>
-  <Projection>EPSG:3857</Projection><BlockSizeX>256</BlockSizeX><BlockSizeY>256</BlockSizeY>
-  <BandsCount>{bands}</BandsCount><ZeroBlockHttpCodes>204,404</ZeroBlockHttpCodes><MaxConnections>4</MaxConnections>
-</GDAL_WMS>"""
-
-
 # -- bad input: one line, exit code 2, nothing left behind ----------------------
-
-def run_dus(capsys, args):
-    with pytest.raises(SystemExit) as exc:
-        dus_main(args)
-    err = capsys.readouterr().err.strip()
-    return exc.value.code, err
-
 
 @pytest.mark.parametrize(
     "extra, needle",
@@ -255,10 +233,10 @@ def run_dus(capsys, args):
         (["--bbox", "31.3", "30.0", "31.4", "30.1", "-z", "15", "--max-tiles", "5"], "tiles asked for"),
     ],
 )
-def test_bad_area_and_zoom(tmp_path, capsys, serve, extra, needle):
+def test_bad_area_and_zoom(tmp_path, run_dus, serve, extra, needle):
     srv = serve(RecordingSource())
     out = tmp_path / "o.tif"
-    code, err = run_dus(capsys, ["fetch", "-q", "-p", srv.template(), *extra, "-o", str(out)])
+    code, _, err = run_dus(["fetch", "-q", "-p", srv.template(), *extra, "-o", str(out)])
     assert code == 2 and needle in err and len(err.splitlines()) == 1
     assert not out.exists() and leftovers(tmp_path) == []
 
@@ -271,29 +249,29 @@ def test_bad_area_and_zoom(tmp_path, capsys, serve, extra, needle):
         ("http://127.0.0.1:9/{z}/{x}/{y}.png", "cannot reach"),
     ],
 )
-def test_bad_providers(tmp_path, capsys, provider, needle):
+def test_bad_providers(tmp_path, run_dus, provider, needle):
     out = tmp_path / "o.tif"
-    code, err = run_dus(capsys, ["fetch", "-q", "-p", provider, "--bbox", *map(str, BBOX), "-z", "13",
+    code, _, err = run_dus(["fetch", "-q", "-p", provider, "--bbox", *map(str, BBOX), "-z", "13",
                                  "--retries", "1", "-o", str(out)])
     assert code == 2 and needle in err and len(err.splitlines()) == 1
     assert not out.exists() and leftovers(tmp_path) == []
 
 
-def test_output_in_missing_folder(tmp_path, capsys, serve):
+def test_output_in_missing_folder(tmp_path, run_dus, serve):
     srv = serve(RecordingSource())
-    code, err = run_dus(capsys, ["fetch", "-p", srv.template(), "--bbox", *map(str, BBOX), "-z", "13",
+    code, _, err = run_dus(["fetch", "-p", srv.template(), "--bbox", *map(str, BBOX), "-z", "13",
                                  "-o", str(tmp_path / "nope" / "o.tif")])
     assert code == 2 and "does not exist" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "nope").exists()
 
 
-def test_cli_summary_line(tmp_path, capsys, serve):
+def test_cli_summary_line(tmp_path, run_dus, serve):
     srv = serve(RecordingSource())
     out = tmp_path / "o.tif"
-    with pytest.raises(SystemExit) as exc:
-        dus_main(["fetch", "-q", "-p", srv.template(), "--bbox", *map(str, BBOX), "--resolution", "5", "-o", str(out)])
-    assert exc.value.code == 0
-    lines = capsys.readouterr().out.strip().splitlines()
+    code, stdout, _ = run_dus(["fetch", "-q", "-p", srv.template(), "--bbox", *map(str, BBOX), "--resolution", "5",
+                               "-o", str(out)])
+    assert code == 0
+    lines = stdout.strip().splitlines()
     assert len(lines) == 1 and "zoom 15" in lines[0] and "fetched" in lines[0]
     assert out.exists()
 

@@ -3,24 +3,14 @@
 from __future__ import annotations
 
 import cv2
-import mercantile
 import numpy as np
 import pytest
 import rasterio
-from test_fetch import gdal_tms_xml
+from conftest import gdal_tms_xml, pyramid_bbox
 
 from geotiles import fetch
 from geotiles.downloader import DownloadOptions
-from geotiles.server import directory_source
-
-
-def pyramid_bbox(root, zoom):
-    """The lon/lat bbox of every tile the pyramid holds at ``zoom``, and the tiles."""
-    tiles = [mercantile.Tile(int(p.parent.name), int(p.stem), zoom) for p in (root / str(zoom)).glob("*/*.png")]
-    bounds = [mercantile.bounds(t) for t in tiles]
-    eps = 1e-9  # keep the box strictly inside the outer tiles' edges
-    return (min(b.west for b in bounds) + eps, min(b.south for b in bounds) + eps,
-            max(b.east for b in bounds) - eps, max(b.north for b in bounds) - eps), tiles
+from geotiles.sources import directory_source
 
 
 @pytest.mark.parametrize("area", ["kampala", "virac"])

@@ -6,31 +6,13 @@ import h5py
 import numpy as np
 import pytest
 import rasterio
-from affine import Affine
-from conftest import leftovers
+from conftest import leftovers, make_map
 from rasterio.windows import Window
 
-from catalog.cli import main as dus_main
 from geotiles.augment import Augment
 from geotiles.dataset import PatchDataset
 from geotiles.errors import InvalidParameter, OutputError, RasterError
 from geotiles.patches import write_patches
-
-
-def make_map(path, width, height, seed=0, crs="EPSG:3857", origin=(3_490_000.0, 3_510_000.0), res=1.19,
-             hole=None):
-    rng = np.random.default_rng(seed)
-    data = rng.integers(0, 255, (3, height, width), dtype=np.uint8)
-    with rasterio.Env(GDAL_TIFF_INTERNAL_MASK=True):
-        with rasterio.open(path, "w", driver="GTiff", width=width, height=height, count=3, dtype="uint8", crs=crs,
-                           transform=Affine(res, 0, origin[0], 0, -res, origin[1]), tiled=True) as ds:
-            ds.write(data)
-            mask = np.full((height, width), 255, np.uint8)
-            if hole:
-                r0, r1, c0, c1 = hole
-                mask[r0:r1, c0:c1] = 0
-            ds.write_mask(mask)
-    return path
 
 
 @pytest.fixture
@@ -114,7 +96,7 @@ def test_window_in_metres(tmp_path):
 
 
 @pytest.mark.parametrize("case", ["too_big", "stride0", "nogeo", "corrupt", "crs", "exists"])
-def test_bad_input(tmp_path, capsys, maps, case):
+def test_bad_input(tmp_path, run_dus, maps, case):
     out = tmp_path / "out.h5"
     args = [str(maps[0]), "--window", "64"]
     if case == "too_big":
@@ -135,10 +117,8 @@ def test_bad_input(tmp_path, capsys, maps, case):
         args = [str(maps[0]), str(other), "--window", "64"]
     elif case == "exists":
         out.write_bytes(b"keep me")
-    with pytest.raises(SystemExit) as exc:
-        dus_main(["patches", *args, "-o", str(out)])
-    err = capsys.readouterr().err.strip()
-    assert exc.value.code == 2 and len(err.splitlines()) == 1 and err.startswith("dus: error:"), err
+    code, _, err = run_dus(["patches", *args, "-o", str(out)])
+    assert code == 2 and len(err.splitlines()) == 1 and err.startswith("dus: error:"), err
     assert leftovers(tmp_path) == []
     assert (out.read_bytes() == b"keep me") if case == "exists" else not out.exists()
 

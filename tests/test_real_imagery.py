@@ -5,13 +5,15 @@ from __future__ import annotations
 import h5py
 import numpy as np
 import pytest
-from test_fetch_oam import pyramid_bbox
+from conftest import SHARED, pyramid_bbox
 
 from geotiles import fetch
 from geotiles.downloader import DownloadOptions
 from geotiles.ingest import resample_map
-from geotiles.patches import ground_m_per_px, open_map, write_patches
-from geotiles.server import directory_source
+from geotiles.maps import DistrictMap
+from geotiles.patches import write_patches
+from geotiles.server import TileServer
+from geotiles.sources import directory_source
 from localize.backbones import load_backbone
 from localize.classifier import train_classifier
 
@@ -20,12 +22,8 @@ TOWNS = ["zanzibar", "kampala", "kathmandu", "virac", "nairobi"]
 
 @pytest.fixture(scope="module")
 def town_maps(tmp_path_factory):
-    from conftest import SHARED
-
     if not (SHARED / "oam").is_dir():
         pytest.skip("../shared/data/oam is absent")
-    from geotiles.server import TileServer
-
     out = tmp_path_factory.mktemp("oam")
     maps = {1.2: [], 0.6: []}
     for t in TOWNS:
@@ -38,15 +36,15 @@ def town_maps(tmp_path_factory):
     return maps
 
 
-@pytest.mark.parametrize("m_per_px", [1.2, 0.6])
-def test_town_classification_with_spatial_split(town_maps, tmp_path, m_per_px):
-    for p in town_maps[m_per_px]:
-        with open_map(p) as ds:
-            assert ground_m_per_px(ds) == pytest.approx(m_per_px, rel=0.01)
-            assert (ds.read_masks(1) == 0).any()  # the gap between the tile blocks stays masked
+@pytest.mark.parametrize("gsd_m", [1.2, 0.6])
+def test_town_classification_with_spatial_split(town_maps, tmp_path, gsd_m):
+    for p in town_maps[gsd_m]:
+        with DistrictMap(p) as m:
+            assert m.gsd_m == pytest.approx(gsd_m, rel=0.01)
+            assert not m.valid_mask().all()  # the gap between the tile blocks stays masked
     # 48 m windows; validation is a band of each town's rows, 40 m away from the training rows
-    s = write_patches(town_maps[m_per_px], tmp_path / "p.h5", window_m=48, balance=60, split=0.3,
-                      split_gap=int(40 / m_per_px), resize=224, names=TOWNS)
+    s = write_patches(town_maps[gsd_m], tmp_path / "p.h5", window_m=48, balance=60, split=0.3,
+                      split_gap=int(40 / gsd_m), resize=224, names=TOWNS)
     with h5py.File(s.path) as h5:
         assert (h5["split"][:] == 1).sum() >= 30
     clf, hist = train_classifier(load_backbone("efficientnet-lite0"), s.path, views=2)

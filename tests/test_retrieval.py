@@ -10,16 +10,16 @@ import numpy as np
 import pytest
 import rasterio
 from rasterio.windows import Window
-from test_catalog import run_dus
 
-from geotiles.patches import ground_m_per_px
+from geotiles.geodesy import footprint, geodesic_m, to_lonlat
+from geotiles.maps import DistrictMap
 from geotiles.synthetic import SyntheticCity
 from localize.backbones import load_backbone
 from localize.errors import PreprocessingMismatch, QueryError, StoreError
 from localize.features import Grid, dense_features, patch_features
 from localize.featurestore import FeatureStore, build_store
-from localize.geo import footprint, geodesic_m, to_lonlat
-from localize.locate import Locator, gsd_from_camera, to_network
+from localize.locate import Locator, to_network
+from localize.queries import gsd_from_camera
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +32,8 @@ def maps(tmp_path_factory):
     """Reference and query renderings of one 768 px synthetic district, as GeoTIFFs."""
     from geotiles import fetch
 
-    d = tmp_path_factory.mktemp("maps")
+    d = tmp_path_factory.mktemp("maps") / "heliopolis"
+    d.mkdir()
     city = SyntheticCity("synthetic7", "reference", 768)
     spec = next(s for s in city.districts if s.slug == "heliopolis")
     out = {}
@@ -50,10 +51,10 @@ def store(maps, vgg, tmp_path_factory):
 
 
 def cut(path, col, row, size=500):
-    with rasterio.open(path) as ds:
-        img = ds.read((1, 2, 3), window=Window(col, row, size, size)).transpose(1, 2, 0)
-        lon, lat = to_lonlat(ds.crs, *(ds.transform @ (col + size / 2, row + size / 2)))
-        return img, ground_m_per_px(ds), float(lon), float(lat)
+    with DistrictMap(path) as m:
+        rgb, _ = m.read(Window(col, row, size, size))
+        lon, lat = m.lonlat(col + size / 2, row + size / 2)
+        return rgb.transpose(1, 2, 0), m.gsd_m, float(lon), float(lat)
 
 
 def test_store_layout_and_records(store, maps):
@@ -118,10 +119,10 @@ def test_refinement_reaches_metres_across_providers(store, maps, vgg):
 
 def test_dense_features_match_per_patch_ones(maps, vgg):
     g = Grid(500, 224, 16)
-    with rasterio.open(maps["reference"]) as ds:
-        dense = dense_features(vgg, ds, g, "block4_pool")
+    with DistrictMap(maps["reference"]) as m:
+        dense = dense_features(vgg, m, g, "block4_pool")
         cells = np.array([[0, 0], [3, 5], [7, 7]])
-        patch = patch_features(vgg, ds, g, "block4_pool", cells).astype(np.float32)
+        patch = patch_features(vgg, m, g, "block4_pool", cells).astype(np.float32)
     n = g.window_cells
     for (r, c), p in zip(cells, patch):
         d = dense[:, r:r + n, c:c + n].astype(np.float32).ravel()
@@ -148,7 +149,7 @@ def test_store_refuses_other_backbone(store):
 
 
 @pytest.mark.parametrize("damage", ["truncate", "junk", "not-a-store"])
-def test_corrupt_store_is_refused(store, tmp_path, damage, capsys):
+def test_corrupt_store_is_refused(store, tmp_path, damage, run_dus):
     bad = tmp_path / "bad.h5"
     data = store.read_bytes()
     if damage == "truncate":
@@ -164,7 +165,7 @@ def test_corrupt_store_is_refused(store, tmp_path, damage, capsys):
     import cv2
 
     cv2.imwrite(str(img), np.zeros((500, 500, 3), np.uint8))
-    code, _, err = run_dus(capsys, ["locate", "--store", str(bad), str(img), "--gsd", "1", "-o", str(tmp_path / "p.geojson")])
+    code, _, err = run_dus(["locate", "--store", str(bad), str(img), "--gsd", "1", "-o", str(tmp_path / "p.geojson")])
     assert code == 2 and "Traceback" not in err and err.count("\n") == 0
     assert not (tmp_path / "p.geojson").exists()
 
@@ -209,7 +210,7 @@ RFC7946_POINT_OR_POLYGON = {
 }
 
 
-def test_cli_locate_writes_rfc7946(store, maps, tmp_path, capsys):
+def test_cli_locate_writes_rfc7946(store, maps, tmp_path, run_dus):
     with rasterio.open(maps["query"]) as ds:
         prof = ds.profile | {"width": 520, "height": 520, "transform": ds.window_transform(Window(120, 100, 520, 520))}
         data = ds.read(window=Window(120, 100, 520, 520))
@@ -217,7 +218,7 @@ def test_cli_locate_writes_rfc7946(store, maps, tmp_path, capsys):
     q = tmp_path / "q.tif"
     with rasterio.open(q, "w", **{k: v for k, v in prof.items() if k not in ("blockxsize", "blockysize", "tiled")}) as out:
         out.write(data)
-    code, out, err = run_dus(capsys, ["locate", "--store", str(store), str(q), "--heading", "0", "--refine",
+    code, out, err = run_dus(["locate", "--store", str(store), str(q), "--heading", "0", "--refine",
                                       "--footprint", "-o", str(tmp_path / "p.geojson")])
     assert code == 0, err
     doc = json.loads((tmp_path / "p.geojson").read_text())
@@ -245,26 +246,26 @@ def test_footprint_side_in_ground_metres(store):
         assert side == pytest.approx(500 * float(st.meta["ground_m_per_px"]), rel=5e-3)
 
 
-def test_cli_index_and_evaluate_retrieval(maps, tmp_path, capsys):
+def test_cli_index_and_evaluate_retrieval(maps, tmp_path, run_dus):
     s = tmp_path / "s.h5"
-    code, out, err = run_dus(capsys, ["index", str(maps["reference"]), "-o", str(s), "--stride", "72", "-q"])
+    code, out, err = run_dus(["index", str(maps["reference"]), "-o", str(s), "--stride", "72", "-q"])
     assert code == 0, err
-    code, out, err = run_dus(capsys, ["evaluate-retrieval", "--store", str(s), "--query-map", str(maps["query"]),
-                                      "--per-district", "3", "--no-refine", "--out", str(tmp_path / "ev"), "-q"])
+    code, out, err = run_dus(["evaluate-retrieval", "--store", str(s), "--query-map", str(maps["query"]),
+                                      "--per-district", "3", "--no-refine", "--out-dir", str(tmp_path / "ev"), "-q"])
     assert code == 0, err
     res = json.loads((tmp_path / "ev" / "retrieval.json").read_text())
-    r = res["districts"]["reference"]["retrieval"]  # named after the map by default
+    r = res["districts"]["heliopolis"]["retrieval"]  # named after the map (its catalog folder) by default
     assert r["count"] == 3 and r["mean_m"] < 100
-    assert "| reference |" in (tmp_path / "ev" / "retrieval.md").read_text()
+    assert "| heliopolis |" in (tmp_path / "ev" / "retrieval.md").read_text()
     pos = json.loads((tmp_path / "ev" / "positions.geojson").read_text())
     jsonschema.validate(pos, RFC7946_POINT_OR_POLYGON)
     assert len(pos["features"]) == 3
-    code, _, err = run_dus(capsys, ["index", str(tmp_path / "absent.tif"), "-o", str(tmp_path / "x.h5")])
+    code, _, err = run_dus(["index", str(tmp_path / "absent.tif"), "-o", str(tmp_path / "x.h5")])
     assert code == 2 and "no such map" in err and not (tmp_path / "x.h5").exists()
 
 
 @pytest.mark.parametrize("case", ["no-scale", "altitude-without-fov", "unpaired", "tiny-image"])
-def test_cli_bad_query_input(store, maps, tmp_path, capsys, case):
+def test_cli_bad_query_input(store, maps, tmp_path, run_dus, case):
     import cv2
 
     png = tmp_path / "q.png"
@@ -274,9 +275,9 @@ def test_cli_bad_query_input(store, maps, tmp_path, capsys, case):
         "no-scale": ["locate", "--store", str(store), str(png), "-o", str(out)],
         "altitude-without-fov": ["locate", "--store", str(store), str(png), "--altitude", "300", "-o", str(out)],
         "unpaired": ["evaluate-retrieval", "--store", str(store), "--store", str(store), "--query-map",
-                     str(maps["query"]), "--out", str(tmp_path / "ev")],
+                     str(maps["query"]), "--out-dir", str(tmp_path / "ev")],
         "tiny-image": ["locate", "--store", str(store), str(png), "--gsd", "1.0", "-o", str(out)],
     }[case]
-    code, _, err = run_dus(capsys, args)
+    code, _, err = run_dus(args)
     assert code == 2 and "Traceback" not in err and err.count("\n") == 0, err
     assert not out.exists() and not (tmp_path / "ev").exists()

@@ -6,7 +6,7 @@ import cv2
 import mercantile
 import numpy as np
 import pytest
-import requests
+import urllib3
 
 from geotiles.server import TileServer, parse_tile_path
 from geotiles.synthetic import CAIRO7, DistrictRenderer, SyntheticCity, city_districts
@@ -82,17 +82,18 @@ def test_cairo7_sizes_and_places():
 def test_server_urls(city):
     spec = city.districts[0]
     t = centre_tile(spec, 17)
+    http = urllib3.PoolManager(timeout=10, retries=False)
     with TileServer(city.tile_bytes) as srv:
         base = f"http://127.0.0.1:{srv.port}"
-        xyz = requests.get(f"{base}/17/{t.x}/{t.y}.jpg", timeout=10)
-        tms = requests.get(f"{base}/tms/17/{t.x}/{(1 << 17) - 1 - t.y}.png", timeout=10)
-        quad = requests.get(f"{base}/quadkey/{mercantile.quadkey(t)}.jpeg", timeout=10)
-        assert xyz.status_code == tms.status_code == quad.status_code == 200
+        xyz = http.request("GET", f"{base}/17/{t.x}/{t.y}.jpg")
+        tms = http.request("GET", f"{base}/tms/17/{t.x}/{(1 << 17) - 1 - t.y}.png")
+        quad = http.request("GET", f"{base}/quadkey/{mercantile.quadkey(t)}.jpeg")
+        assert xyz.status == tms.status == quad.status == 200
         assert xyz.headers["Content-Type"] == "image/jpeg"
-        assert xyz.content == tms.content == quad.content
-        assert requests.get(f"{base}/17/0/0.jpg", timeout=10).status_code == 404  # outside the city
+        assert xyz.data == tms.data == quad.data
+        assert http.request("GET", f"{base}/17/0/0.jpg").status == 404  # outside the city
         for bad in ("/", "/17/1/2/3.jpg", "/99/1/1.jpg", "/3/9/9.jpg", "/quadkey/0124.jpg", "/../etc/passwd"):
-            assert requests.get(base + bad, timeout=10).status_code == 404, bad
+            assert http.request("GET", base + bad).status == 404, bad
 
 
 def test_parse_tile_path():

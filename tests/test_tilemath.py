@@ -9,15 +9,15 @@ from geotiles.errors import InvalidBBox, InvalidZoom
 from geotiles.tilemath import (
     MAX_LATITUDE,
     LngLatBbox,
-    ground_resolution,
-    mercator_resolution,
+    gsd_m_at,
+    mercator_m_per_px,
     mosaic_transform,
     quadkey,
     quadkey_to_tile,
     tile_range,
     tms_y,
     validate_bbox,
-    zoom_for_resolution,
+    zoom_for_gsd,
 )
 
 zooms = st.integers(0, 23)
@@ -35,7 +35,7 @@ def test_tile_bounds_round_trip(tile):
     cx, cy = (b.left + b.right) / 2, (b.top + b.bottom) / 2
     lon, lat = mercantile.lnglat(cx, cy)
     assert mercantile.tile(lon, lat, tile.z) == tile
-    assert math.isclose(b.right - b.left, mercator_resolution(tile.z) * 256, rel_tol=1e-9)
+    assert math.isclose(b.right - b.left, mercator_m_per_px(tile.z) * 256, rel_tol=1e-9)
 
 
 @given(tiles())
@@ -53,15 +53,15 @@ def test_tms_y_is_an_involution(tile):
 
 @settings(max_examples=60, deadline=None)
 @given(st.floats(-80, 80), st.floats(0.02, 5000))
-def test_zoom_for_resolution_is_coarsest_fine_enough(lat, metres):
+def test_zoom_for_gsd_is_coarsest_fine_enough(lat, metres):
     try:
-        z = zoom_for_resolution(lat, metres)
+        z = zoom_for_gsd(lat, metres)
     except InvalidZoom:
-        assert ground_resolution(lat, 23) > metres
+        assert gsd_m_at(lat, 23) > metres
         return
-    assert ground_resolution(lat, z) <= metres
+    assert gsd_m_at(lat, z) <= metres
     if z > 0:
-        assert ground_resolution(lat, z - 1) > metres
+        assert gsd_m_at(lat, z - 1) > metres
 
 
 @settings(max_examples=60, deadline=None)
@@ -81,10 +81,10 @@ def test_tile_range_covers_bbox_and_transform_is_exact(west, south, dw, dh, z):
     assert ul.top >= top - tol and lr.bottom <= bottom + tol
 
 
-def test_ground_resolution_at_cairo_is_not_the_mercator_one():
-    assert mercator_resolution(17) == pytest.approx(1.1943, abs=1e-4)
-    assert ground_resolution(30.05, 17) == pytest.approx(1.034, abs=0.005)
-    assert zoom_for_resolution(30.05, 1.05) == 17
+def test_gsd_m_at_at_cairo_is_not_the_mercator_one():
+    assert mercator_m_per_px(17) == pytest.approx(1.1943, abs=1e-4)
+    assert gsd_m_at(30.05, 17) == pytest.approx(1.034, abs=0.005)
+    assert zoom_for_gsd(30.05, 1.05) == 17
 
 
 @pytest.mark.parametrize(

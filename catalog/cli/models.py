@@ -1,0 +1,149 @@
+"""``dus train``, ``dus evaluate``, ``dus classify``, ``dus sweep``: the district classifier
+(:mod:`localize.classifier`)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from geotiles.samplers import MIN_WINDOW_PX
+from localize.registry import TAPS
+
+from .options import (
+    backbone_option,
+    catalog_option,
+    existing_file,
+    out_dir_option,
+    output_option,
+    overwrite_option,
+    progress_printer,
+    quiet_option,
+    seed_option,
+    weights_option,
+)
+
+views_option = click.option("--views", type=click.IntRange(0, 16), default=1, show_default=True,
+                            help="Augmented views per patch (seeded rotations and flips).")
+fine_tune_option = click.option("--fine-tune", is_flag=True, help="Then retrain VGG16's last conv block with the head.")
+model_option = click.option("--model", "model_path", required=True, type=click.Path(dir_okay=False, path_type=Path),
+                            help="A district classifier (MODEL.pt with MODEL.json beside it).")
+
+
+@click.command("train")
+@click.option("--patches", "train_path", required=True, type=existing_file())
+@click.option("--val", "val_path", type=existing_file(), default=None,
+              help="Validation patches [default: the validation split of --patches, if it has one].")
+@output_option
+@backbone_option()
+@weights_option
+@click.option("--tap", type=click.Choice(TAPS), default=None, help="Backbone layer to pool [default: the last one].")
+@views_option
+@click.option("--epochs", type=click.IntRange(1), default=300, show_default=True)
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=1e-2, show_default=True)
+@fine_tune_option
+@click.option("--tune-epochs", type=click.IntRange(1), default=6, show_default=True)
+@seed_option
+@overwrite_option
+@quiet_option
+def train_cmd(train_path, val_path, output, backbone, weights, tap, views, epochs, lr, fine_tune, tune_epochs, seed,
+              overwrite, quiet):
+    """Train a district classifier (frozen backbone, pooled features, dense layer, Adam)."""
+    from geotiles.files import check_output_path
+    from localize.backbones import load_backbone
+    from localize.classifier import train_classifier
+
+    check_output_path(output, overwrite)
+    b = load_backbone(backbone, weights)
+    clf, hist = train_classifier(b, train_path, val_path, tap=tap, views=views, epochs=epochs, lr=lr, seed=seed,
+                                 fine_tune=fine_tune, tune_epochs=tune_epochs, progress=progress_printer(quiet))
+    clf.save(output)
+    click.echo(json.dumps({"model": str(output), "train_accuracy": hist["train_accuracy"],
+                           "val_accuracy": hist.get("val_accuracy"),
+                           **({"tuned_val_accuracy": hist.get("tuned_val_accuracy")} if fine_tune else {})}))
+
+
+@click.command("evaluate")
+@model_option
+@click.option("--patches", required=True, type=existing_file())
+@click.option("--out-dir", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Also write metrics.json and confusion.png here.")
+@quiet_option
+def evaluate_cmd(model_path, patches, out_dir, quiet):
+    """Accuracy, per-district precision and recall, and the confusion matrix on test patches."""
+    from geotiles.files import atomic_write_text
+    from localize.classifier import DistrictClassifier, evaluate_classifier, plot_confusion
+
+    clf = DistrictClassifier.load(model_path)
+    m = evaluate_classifier(clf, patches, progress=progress_printer(quiet))
+    if out_dir:
+        atomic_write_text(out_dir / "metrics.json", json.dumps(m, indent=2) + "\n")
+        plot_confusion(m, out_dir / "confusion.png")
+    click.echo(json.dumps({"accuracy": m["accuracy"],
+                           "patches": int(sum(v["support"] for v in m["per_district"].values())),
+                           "per_district": {k: v["recall"] for k, v in m["per_district"].items()}}))
+
+
+@click.command("classify")
+@model_option
+@click.argument("images", nargs=-1, required=True, type=existing_file())
+def classify_cmd(model_path, images):
+    """District and probabilities of each image (PNG, JPEG or GeoTIFF), as JSON lines."""
+    from localize.classifier import DistrictClassifier
+    from localize.queries import read_image
+
+    clf = DistrictClassifier.load(model_path)
+    b = clf.backbone()
+    for p in images:
+        prob = clf.predict_image(read_image(p), b)
+        k = int(prob.argmax())
+        click.echo(json.dumps({"image": str(p), "district": clf.classes[k], "probability": float(prob[k]),
+                               "probabilities": dict(zip(clf.classes, map(float, prob)))}))
+
+
+def _windows(ctx, param, value: str) -> list[int]:
+    try:
+        ws = [int(v) for v in value.split(",") if v.strip()]
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated pixel sizes, got {value!r}") from None
+    if not ws or min(ws) < MIN_WINDOW_PX:
+        raise click.BadParameter(f"give window sizes of at least {MIN_WINDOW_PX} px, e.g. 200,300,400,500,600")
+    return ws
+
+
+@click.command("sweep")
+@catalog_option
+@click.option("--windows", callback=_windows, default="200,300,400,500,600", show_default=True,
+              help="Window sizes (px), comma-separated.")
+@out_dir_option("Folder for the patch files, models, sweep.json and sweep.png.")
+@backbone_option()
+@weights_option
+@click.option("--train-per-district", type=click.IntRange(2), default=40, show_default=True)
+@click.option("--test-per-district", type=click.IntRange(1), default=30, show_default=True)
+@views_option
+@fine_tune_option
+@seed_option
+@quiet_option
+def sweep_cmd(root, windows, out_dir, backbone, weights, train_per_district, test_per_district, views, fine_tune,
+              seed, quiet):
+    """One district classifier per window size: accuracy against window (the paper's Fig. 3)."""
+    from localize.backbones import load_backbone
+    from localize.sweep import sweep
+
+    from ..errors import CatalogError
+    from ..store import DistrictCatalog
+
+    ds = DistrictCatalog.open(root).districts()
+    missing = [d.slug for d in ds if not {"reference-map", "query-map"} <= set(d.artefacts)]
+    if missing:
+        raise CatalogError(f"districts {missing} have no reference and query maps: "
+                           f"run dus build -c {root} --stage fetch")
+    r = sweep([d.artefacts["reference-map"].path for d in ds], [d.artefacts["query-map"].path for d in ds],
+              [d.slug for d in ds], windows, out_dir, load_backbone(backbone, weights),
+              train_per_district=train_per_district, test_per_district=test_per_district, views=views, seed=seed,
+              fine_tune=fine_tune, log=None if quiet else (lambda m: click.echo(m, err=True)))
+    click.echo(json.dumps({"out_dir": str(out_dir), "accuracy": {row["window_px"]: row["accuracy"] for row in r["rows"]}}))
+
+
+COMMANDS = (train_cmd, evaluate_cmd, classify_cmd, sweep_cmd)

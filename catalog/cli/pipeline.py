@@ -1,0 +1,123 @@
+"""``dus catalog ...``, ``dus build``, ``dus demo``: districts, whole-catalog builds, the demo
+(:mod:`catalog.store`, :mod:`catalog.build`, :mod:`catalog.demo`)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from localize.registry import FAST_BACKBONE
+
+from ..build import STAGES
+from ..presets import PRESETS
+from .options import backbone_option, catalog_option, out_dir_option, quiet_option
+from .tiles import district_size_option, full_option
+
+jobs_option = click.option("--jobs", "-j", type=click.IntRange(1, 32), default=2, show_default=True,
+                           help="Tasks run at once.")
+
+
+@click.group("catalog")
+def catalog_group() -> None:
+    """Districts and the artefacts built from them (a STAC catalog)."""
+
+
+@catalog_group.command("init")
+@catalog_option
+@click.option("--preset", type=click.Choice(PRESETS), default=None,
+              help="cairo7 (the paper's districts) or synthetic7 (the built-in city) [default: an empty catalog].")
+@full_option
+@district_size_option
+def catalog_init(root, preset, full, size_px):
+    """Create a catalog folder, empty or from a preset."""
+    from ..store import DistrictCatalog
+
+    cat = DistrictCatalog.init(root, preset, full=full, size_px=size_px)
+    click.echo(f"{root}: {len(cat.slugs())} districts")
+
+
+@catalog_group.command("list")
+@catalog_option
+def catalog_list(root):
+    """One line per district: slug, name, zoom, artefacts."""
+    from ..store import DistrictCatalog
+
+    for d in DistrictCatalog.open(root).districts():
+        click.echo(f"{d.slug}\t{d.name}\tzoom {d.zoom}\t{', '.join(sorted(d.artefacts)) or '-'}")
+
+
+@catalog_group.command("show")
+@click.argument("slug")
+@catalog_option
+def catalog_show(slug, root):
+    """A district as JSON."""
+    from ..store import DistrictCatalog, check_slug
+
+    click.echo(json.dumps(DistrictCatalog.open(root).district(check_slug(slug)).to_dict(), indent=2))
+
+
+@catalog_group.command("add")
+@click.argument("slug")
+@catalog_option
+@click.option("--name", default=None, help="Display name [default: the slug].")
+@click.option("--bbox", nargs=4, type=float, default=None, metavar="WEST SOUTH EAST NORTH")
+@click.option("--geojson", type=click.Path(path_type=Path), default=None, help="RFC 7946 polygon file.")
+@click.option("--reference", "reference", required=True, help="Provider of the on-board map.")
+@click.option("--query", "query", required=True, help="Provider standing in for drone footage.")
+@click.option("--zoom", type=int, default=17, show_default=True)
+def catalog_add(slug, root, name, bbox, geojson, reference, query, zoom):
+    """Add a district SLUG from a bbox or a GeoJSON polygon."""
+    from shapely.geometry import box, mapping
+
+    from geotiles.areas import read_geojson_area
+    from geotiles.providers import resolve_provider
+    from geotiles.tilemath import validate_bbox
+
+    from ..store import DistrictCatalog, check_slug
+
+    check_slug(slug)
+    if (bbox is None) == (geojson is None):
+        raise click.UsageError("give exactly one of --bbox and --geojson")
+    geom = mapping(box(*validate_bbox(*bbox))) if bbox else mapping(read_geojson_area(geojson))
+    for p in (reference, query):
+        resolve_provider(p)
+    d = DistrictCatalog.open(root).add_district(slug, name or slug, geom, {"reference": reference, "query": query}, zoom)
+    click.echo(f"added {d.slug}: bbox {', '.join(f'{v:.5f}' for v in d.bbox)}")
+
+
+@click.command("build")
+@catalog_option
+@click.option("--stage", "stages", multiple=True, type=click.Choice(list(STAGES)),
+              help="Only these stages (repeatable) [default: all, in order].")
+@click.option("--district", "districts", multiple=True, help="Only these districts (repeatable).")
+@jobs_option
+@backbone_option(help="Backbone of the classifier stage.")
+@quiet_option
+def build_cmd(root, stages, districts, jobs, backbone, quiet):
+    """Build every stage for every district of the catalog (skips what is up to date)."""
+    from ..build import build
+
+    rep = build(root, stages=list(stages) or None, districts=list(districts) or None, jobs=jobs, quiet=True,
+                backbone=backbone, log=None if quiet else (lambda m: click.echo(m, err=True)))
+    click.echo(rep.line())
+
+
+@click.command("demo")
+@out_dir_option("Report folder (its catalog is made anew).", default=Path("demo-out"))
+@district_size_option
+@jobs_option
+@backbone_option(default=FAST_BACKBONE, help="Classifier backbone (vgg16 is the paper's; about 2 minutes more).")
+@quiet_option
+def demo_cmd(out_dir, size_px, jobs, backbone, quiet):
+    """Run the whole pipeline on the built-in synthetic city and write a report folder."""
+    from geotiles.synthetic import DEMO_SIZE_PX
+
+    from ..demo import run_demo
+
+    run_demo(out_dir, size_px=size_px or DEMO_SIZE_PX, jobs=jobs, quiet=quiet, backbone=backbone,
+             log=(lambda m: None) if quiet else (lambda m: click.echo(m, err=True)))
+
+
+COMMANDS = (catalog_group, build_cmd, demo_cmd)

@@ -1,0 +1,116 @@
+"""Geodesy and GeoJSON: one WGS84 ellipsoid, cached transformers, ground metres, RFC 7946 features.
+
+Distances are metres on the WGS84 ellipsoid (pyproj ``Geod``), never Web Mercator
+units: at latitude phi one Web Mercator metre is about ``cos(phi)`` ground metres.
+GeoJSON coordinates are (longitude, latitude) degrees; polygons are closed and their
+exterior rings counter-clockwise (RFC 7946 section 3.1.6).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pyproj import CRS, Geod, Transformer
+
+#: The one ellipsoid every distance is measured on.
+GEOD = Geod(ellps="WGS84")
+LONLAT = "EPSG:4326"
+
+
+def _crs_key(crs: Any) -> str:
+    if isinstance(crs, str):
+        return crs
+    to_wkt = getattr(crs, "to_wkt", None)
+    return to_wkt() if to_wkt else CRS.from_user_input(crs).to_wkt()
+
+
+@lru_cache(maxsize=64)
+def _transformer(src: str, dst: str) -> Transformer:
+    return Transformer.from_crs(CRS.from_user_input(src), CRS.from_user_input(dst), always_xy=True)
+
+
+def transformer(src: Any, dst: Any = LONLAT) -> Transformer:
+    """A cached ``always_xy`` transformer from ``src`` to ``dst`` (any CRS pyproj or rasterio takes)."""
+    return _transformer(_crs_key(src), _crs_key(dst))
+
+
+def to_lonlat(crs: Any, x, y) -> tuple[np.ndarray, np.ndarray]:
+    """Map-CRS coordinates to (lon, lat) degrees (WGS84)."""
+    lon, lat = transformer(crs).transform(x, y)
+    return np.asarray(lon), np.asarray(lat)
+
+
+def from_lonlat(crs: Any, lon, lat) -> tuple[np.ndarray, np.ndarray]:
+    """(lon, lat) degrees to map-CRS coordinates."""
+    x, y = transformer(LONLAT, crs).transform(lon, lat)
+    return np.asarray(x), np.asarray(y)
+
+
+def geodesic_m(lon1, lat1, lon2, lat2) -> np.ndarray:
+    """Distance in metres on the WGS84 ellipsoid between (lon1, lat1) and (lon2, lat2), element-wise."""
+    return np.asarray(GEOD.inv(lon1, lat1, lon2, lat2)[2], np.float64)
+
+
+def ground_m_per_px(crs: Any, transform, col: float, row: float) -> float:
+    """True ground metres per pixel at pixel (col, row) of a raster: the mean of the geodesic
+    lengths of one pixel step along the columns and along the rows."""
+    x0, y0 = transform @ (col, row)
+    lon, lat = to_lonlat(crs, [x0, x0 + transform.a, x0 + transform.b], [y0, y0 + transform.d, y0 + transform.e])
+    ew = GEOD.inv(lon[0], lat[0], lon[1], lat[1])[2]
+    ns = GEOD.inv(lon[0], lat[0], lon[2], lat[2])[2]
+    return 0.5 * (ew + ns)
+
+
+# -- GeoJSON (RFC 7946) ---------------------------------------------------------
+
+def point_feature(lon: float, lat: float, properties: dict | None = None) -> dict:
+    """A GeoJSON Point Feature at (lon, lat) degrees."""
+    return {"type": "Feature", "geometry": {"type": "Point", "coordinates": [float(lon), float(lat)]},
+            "properties": dict(properties or {})}
+
+
+def polygon_feature(geometry: dict, properties: dict | None = None) -> dict:
+    """A GeoJSON Feature of a Polygon geometry."""
+    return {"type": "Feature", "geometry": geometry, "properties": dict(properties or {})}
+
+
+def feature_collection(features: list[dict]) -> dict:
+    return {"type": "FeatureCollection", "features": features}
+
+
+def footprint(crs: Any, transform, col: float, row: float, size_px: float, heading_deg: float = 0.0,
+              points_per_side: int = 4) -> dict:
+    """The ground polygon (GeoJSON, lon/lat) of a square window at upper-left (col, row) map px,
+    rotated by ``heading_deg`` about its centre; edges densified so it stays true after projection."""
+    t = np.linspace(0, 1, points_per_side, endpoint=False)
+    unit = np.concatenate([np.stack([t, np.zeros_like(t)], 1), np.stack([np.ones_like(t), t], 1),
+                           np.stack([1 - t, np.ones_like(t)], 1), np.stack([np.zeros_like(t), 1 - t], 1)])
+    a = np.radians(heading_deg)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    pts = (unit - 0.5) @ rot.T * size_px + [col + size_px / 2, row + size_px / 2]
+    x, y = transform @ (pts[:, 0], pts[:, 1])
+    lon, lat = to_lonlat(crs, x, y)
+    ring = [[float(a), float(b)] for a, b in zip(lon, lat)]
+    ring.append(ring[0])
+    if _signed_area(ring) < 0:
+        ring.reverse()
+    return {"type": "Polygon", "coordinates": [ring]}
+
+
+def _signed_area(ring: Sequence[Sequence[float]]) -> float:
+    r = np.asarray(ring)
+    return 0.5 * float(np.sum(r[:-1, 0] * r[1:, 1] - r[1:, 0] * r[:-1, 1]))
+
+
+def write_geojson(doc: dict, path: str | Path, overwrite: bool = False) -> Path:
+    """Write a GeoJSON document atomically."""
+    from .files import atomic_write_text, check_output_path
+
+    out = check_output_path(path, overwrite)
+    atomic_write_text(out, json.dumps(doc, indent=1) + "\n")
+    return out

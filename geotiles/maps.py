@@ -1,0 +1,277 @@
+"""District maps: one context-managed reader of a georeferenced RGB GeoTIFF.
+
+Every stage that reads a district map (patches, feature stores, refinement, the
+evaluation, the demo) reads it through :class:`DistrictMap`, in the spirit of
+rio-tiler's ``Reader``: it opens and validates the file, knows its ground metres
+per pixel, reads any window (also one reaching past the edges, at any output size)
+as RGB plus a validity mask, turns pixel positions into map x/y and lon/lat, and
+makes thumbnails.
+
+Validity is the same whatever kind of GeoTIFF holds the map (:data:`MASK_KINDS`):
+an internal mask band, an alpha band, a nodata value (a pixel is invalid only where
+all three bands hold it), or no mask at all (every pixel inside the map is valid).
+Pixels outside the map are always invalid. Masks are never read through rasterio's
+``boundless`` path, which returns 1 rather than 255 for valid pixels of a map without
+a mask (it goes through a VRT).
+
+Pixel positions are (col, row) in map pixels with the corner convention of the
+geotransform: pixel (0, 0)'s upper-left corner is at ``transform @ (0, 0)``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from contextlib import contextmanager
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+import rasterio
+import rasterio.windows
+from affine import Affine
+from rasterio.enums import MaskFlags, Resampling
+from rasterio.windows import Window
+
+from .errors import RasterError
+from .geodesy import ground_m_per_px, to_lonlat
+
+#: How a GeoTIFF marks its invalid pixels.
+MASK_KINDS = ("none", "nodata", "alpha", "internal")
+RGB = (1, 2, 3)
+_EPS = 1e-6
+#: Map rows read at once when a whole-map mask is summarised, so memory stays bounded.
+_BAND_ROWS = 1024
+
+
+def default_district_name(path: str | Path) -> str:
+    """A catalog map ``<slug>/reference.tif`` is named by its folder; any other by its file stem."""
+    path = Path(path)
+    return path.parent.name if path.stem in ("reference", "query") else path.stem
+
+
+class DistrictMap:
+    """A georeferenced RGB district map opened for reading (a context manager).
+
+    Parameters
+    ----------
+    path:
+        A GeoTIFF (or any raster GDAL reads) with a CRS, a geotransform and at least three
+        bands (the first three are red, green, blue).
+
+    Raises
+    ------
+    RasterError
+        If the file is missing, unreadable, not georeferenced, or has fewer than three bands.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise RasterError(f"no such map: {self.path}")
+        try:
+            ds = rasterio.open(self.path)
+        except rasterio.errors.RasterioIOError as exc:
+            raise RasterError(f"cannot read {self.path} as a raster (corrupt or not a GeoTIFF): "
+                              f"{str(exc).splitlines()[0]}") from exc
+        if ds.crs is None or ds.transform == Affine.identity():
+            ds.close()
+            raise RasterError(f"{self.path} has no georeferencing: a CRS and a geotransform are required")
+        if ds.count < 3:
+            ds.close()
+            raise RasterError(f"{self.path} has {ds.count} band(s): RGB maps are required")
+        self._ds = ds
+        self.crs = ds.crs
+        self.transform: Affine = ds.transform
+        self.width: int = ds.width
+        self.height: int = ds.height
+        flags = set(ds.mask_flag_enums[0])
+        if MaskFlags.alpha in flags:
+            self.mask_kind = "alpha"
+        elif MaskFlags.per_dataset in flags:
+            self.mask_kind = "internal"
+        elif MaskFlags.nodata in flags:
+            self.mask_kind = "nodata"
+        else:
+            self.mask_kind = "none"
+
+    # -- context ----------------------------------------------------------------
+    def close(self) -> None:
+        self._ds.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._ds.closed
+
+    def __enter__(self) -> DistrictMap:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"DistrictMap({str(self.path)!r}, {self.width}x{self.height} px, {self.gsd_m:.3f} m/px, mask {self.mask_kind})"
+
+    # -- geometry -----------------------------------------------------------------
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(height, width) in pixels."""
+        return self.height, self.width
+
+    @property
+    def bounds(self):
+        """(left, bottom, right, top) in the map's CRS."""
+        return self._ds.bounds
+
+    @property
+    def district_name(self) -> str:
+        """The district this map shows, by default (see :func:`default_district_name`)."""
+        return default_district_name(self.path)
+
+    @cached_property
+    def gsd_m(self) -> float:
+        """True ground metres per pixel at the map's centre (geodesic, WGS84)."""
+        return ground_m_per_px(self.crs, self.transform, self.width / 2, self.height / 2)
+
+    def xy(self, col, row) -> tuple[np.ndarray, np.ndarray]:
+        """Map-CRS coordinates of pixel positions (col, row), element-wise."""
+        x, y = self.transform @ (np.asarray(col, np.float64), np.asarray(row, np.float64))
+        return np.asarray(x), np.asarray(y)
+
+    def lonlat(self, col, row) -> tuple[np.ndarray, np.ndarray]:
+        """(lon, lat) degrees of pixel positions (col, row), element-wise."""
+        return to_lonlat(self.crs, *self.xy(col, row))
+
+    def window_transform(self, window: Window) -> Affine:
+        """The geotransform of a window of the map (its upper-left pixel at the window's corner)."""
+        return rasterio.windows.transform(window, self.transform)
+
+    def window_centre(self, col, row, size: float) -> tuple[np.ndarray, np.ndarray]:
+        """Map-CRS centre of square windows of ``size`` px at upper-left (col, row)."""
+        return self.xy(np.asarray(col, np.float64) + size / 2, np.asarray(row, np.float64) + size / 2)
+
+    # -- pixels -------------------------------------------------------------------
+    def _inside(self, w: Window, out_h: int, out_w: int) -> tuple[Window, slice, slice] | None:
+        """The part of ``w`` inside the map that maps to whole output pixels, and those pixels."""
+        sy, sx = w.height / out_h, w.width / out_w  # map px per output px
+
+        def span(off: float, step: float, n: int, size: int) -> tuple[int, int]:
+            lo = max(0, math.ceil((0 - off) / step - _EPS))
+            hi = min(n, math.floor((size - off) / step + _EPS))
+            return lo, hi
+
+        r0, r1 = span(w.row_off, sy, out_h, self.height)
+        c0, c1 = span(w.col_off, sx, out_w, self.width)
+        if r1 <= r0 or c1 <= c0:
+            return None
+        src = Window(w.col_off + c0 * sx, w.row_off + r0 * sy, (c1 - c0) * sx, (r1 - r0) * sy)
+        return src, slice(r0, r1), slice(c0, c1)
+
+    @contextmanager
+    def _reading(self) -> Iterator[None]:
+        try:
+            yield
+        except rasterio.errors.RasterioError as exc:
+            raise RasterError(f"cannot read {self.path} (corrupt or truncated?): {str(exc).splitlines()[0]}") from exc
+
+    def _mask(self, src: Window, shape: tuple[int, int], strict: bool = False) -> np.ndarray:
+        """Validity of ``src`` resampled to ``shape``: an output pixel is valid where its nearest
+        source pixel is, or, ``strict``, only where all its source pixels are."""
+        if self.mask_kind == "none":
+            return np.ones(shape, bool)
+        # GDAL reads no "min" resampling: an area average of 0/255 is 255 only where all are valid
+        resampling, threshold = (Resampling.average, 254) if strict else (Resampling.nearest, 0)
+        with self._reading():
+            if self.mask_kind == "nodata":  # invalid only where every band holds the nodata value
+                m = self._ds.read_masks(RGB, window=src, out_shape=(3, *shape), resampling=resampling)
+                return (m > threshold).any(axis=0)
+            return self._ds.read_masks(1, window=src, out_shape=shape, resampling=resampling) > threshold
+
+    def read(self, window: Window | None = None, out_shape: tuple[int, int] | None = None, *,
+             resampling: Resampling = Resampling.average, strict_mask: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """RGB and validity of a window of the map, resampled to ``out_shape``.
+
+        Parameters
+        ----------
+        window:
+            Map pixels (fractional offsets and sizes allowed); it may reach past the map's
+            edges, where pixels come back black and invalid. Default: the whole map.
+        out_shape:
+            (height, width) of the output; default the window's size.
+        resampling:
+            How the image is resampled.
+        strict_mask:
+            An output pixel is valid only where all of its source pixels are (else: where its
+            nearest source pixel is).
+
+        Returns
+        -------
+        rgb : ndarray, uint8, (3, height, width)
+        valid : ndarray, bool, (height, width)
+        """
+        w = window if window is not None else Window(0, 0, self.width, self.height)
+        out_h, out_w = out_shape or (max(1, int(round(w.height))), max(1, int(round(w.width))))
+        rgb = np.zeros((3, out_h, out_w), np.uint8)
+        valid = np.zeros((out_h, out_w), bool)
+        part = self._inside(w, out_h, out_w)
+        if part is None:
+            return rgb, valid
+        src, rows, cols = part
+        shape = (rows.stop - rows.start, cols.stop - cols.start)
+        with self._reading():
+            rgb[:, rows, cols] = self._ds.read(RGB, window=src, out_shape=(3, *shape), resampling=resampling)
+        valid[rows, cols] = self._mask(src, shape, strict_mask)
+        return rgb, valid
+
+    def valid_mask(self) -> np.ndarray:
+        """Validity (height, width) bool of every pixel of the map."""
+        out = np.ones(self.shape, bool)
+        if self.mask_kind == "none":
+            return out
+        for r0 in range(0, self.height, _BAND_ROWS):
+            w = Window(0, r0, self.width, min(_BAND_ROWS, self.height - r0))
+            out[r0:r0 + int(w.height)] = self._mask(w, (int(w.height), self.width))
+        return out
+
+    def valid_share(self, cell_px: float, rows: int, cols: int) -> np.ndarray:
+        """Share of valid pixels (rows, cols) float32 in each cell of a grid of ``cell_px`` map px
+        from the map's origin (cell (i, j) covers px [i, i + 1) * cell_px down, [j, j + 1) across;
+        its edges are rounded to whole pixels). Cells or parts past the map count as invalid."""
+        out = np.zeros((rows, cols), np.float32)
+        edges_c = np.round(np.arange(cols + 1) * cell_px).astype(np.int64)
+        edges_r = np.round(np.arange(rows + 1) * cell_px).astype(np.int64)
+        band_cells = max(1, int(_BAND_ROWS // cell_px))
+        for i0 in range(0, rows, band_cells):
+            i1 = min(rows, i0 + band_cells)
+            r0, r1 = int(edges_r[i0]), int(edges_r[i1])
+            ok = np.zeros((r1 - r0, int(edges_c[-1])), bool)
+            h, w = min(r1, self.height) - r0, min(int(edges_c[-1]), self.width)
+            if h > 0 and w > 0:
+                ok[:h, :w] = (np.ones((h, w), bool) if self.mask_kind == "none"
+                              else self._mask(Window(0, r0, w, h), (h, w)))
+            sat = np.zeros((ok.shape[0] + 1, ok.shape[1] + 1), np.int32)
+            sat[1:, 1:] = ok.cumsum(0, dtype=np.int32).cumsum(1, dtype=np.int32)
+            ra, rb = edges_r[i0:i1] - r0, edges_r[i0 + 1:i1 + 1] - r0
+            ca, cb = edges_c[:-1], edges_c[1:]
+            count = (sat[rb][:, cb] - sat[ra][:, cb] - sat[rb][:, ca] + sat[ra][:, ca]).astype(np.float64)
+            area = np.outer(rb - ra, cb - ca).astype(np.float64)
+            out[i0:i1] = count / np.maximum(area, 1)
+        return out
+
+    def windows(self, positions: np.ndarray, size: int,
+                out_size: int | None = None) -> Iterator[tuple[int, int, np.ndarray, np.ndarray]]:
+        """Each square window of ``size`` px at upper-left (row, col) ``positions``: yields
+        ``(row, col, image, valid)`` with the image (out, out, 3) uint8 (area-averaged to ``out_size``)."""
+        out = out_size or size
+        for r, c in np.asarray(positions, np.int64).reshape(-1, 2):
+            rgb, valid = self.read(Window(int(c), int(r), size, size), (out, out))
+            yield int(r), int(c), np.ascontiguousarray(rgb.transpose(1, 2, 0)), valid
+
+    def thumbnail(self, max_px: int = 320, background: int = 255) -> np.ndarray:
+        """An overview (h, w, 3) uint8 of the whole map, its longer side ``max_px``; masked pixels
+        take the ``background`` grey level."""
+        scale = max(self.width, self.height) / max_px
+        shape = (max(1, round(self.height / scale)), max(1, round(self.width / scale)))
+        rgb, valid = self.read(out_shape=shape)
+        return np.where(valid[..., None], rgb.transpose(1, 2, 0), np.uint8(background)).astype(np.uint8)
+

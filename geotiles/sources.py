@@ -1,0 +1,78 @@
+"""Tile sources: functions from a tile to its image bytes, for providers that are not HTTP.
+
+A tile source is any callable ``tile -> bytes | None`` (None: no imagery there). The
+downloader reads non-HTTP providers through one (a local pyramid folder, the synthetic
+city), and :mod:`geotiles.server` serves any of them over loopback HTTP.
+
+Pattern tiles (:func:`pattern_rgb`) encode in every pixel its own global pixel column
+and row, so a mosaic read back says exactly where each pixel came from
+(:func:`expected_pattern`): the tests and the ingest benchmark check georeferencing with them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import mercantile
+import numpy as np
+
+from .errors import ProviderError
+from .tilemath import ORIGIN_SHIFT, mercator_m_per_px
+
+#: A tile source: tile -> body bytes, or None where there is no tile.
+TileSource = Callable[[mercantile.Tile], "bytes | None"]
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".tif", ".tiff")
+
+
+def directory_source(root: str | Path) -> TileSource:
+    """Tiles of a local pyramid ``ROOT/{z}/{x}/{y}.*`` (any image extension; the last one found
+    is tried first next time)."""
+    root = Path(root)
+    if not root.is_dir():
+        raise ProviderError(f"tile directory does not exist: {root}")
+    suffixes = list(IMAGE_SUFFIXES)
+
+    def source(tile: mercantile.Tile) -> bytes | None:
+        base = root / str(tile.z) / str(tile.x) / str(tile.y)
+        for i, ext in enumerate(suffixes):
+            try:
+                data = base.with_suffix(ext).read_bytes()
+            except (FileNotFoundError, NotADirectoryError):
+                continue
+            if i:  # most pyramids use one extension: try it first next time
+                suffixes.insert(0, suffixes.pop(i))
+            return data
+        return None
+
+    return source
+
+
+def is_pyramid(root: Path) -> bool:
+    """Whether ``root`` holds at least one tile ``{z}/{x}/{y}.ext``."""
+    for zdir in (p for p in root.iterdir() if p.is_dir() and p.name.isdigit()):
+        for xdir in (p for p in zdir.iterdir() if p.is_dir() and p.name.isdigit()):
+            if any(f.suffix.lower() in IMAGE_SUFFIXES for f in xdir.iterdir()):
+                return True
+    return False
+
+
+def pattern_rgb(tile: mercantile.Tile, size: int = 256) -> np.ndarray:
+    """A tile (size, size, 3) uint8 whose every pixel encodes its own global pixel column and row:
+    R = column mod 251, G = row mod 241, B = (column // 251 + 3 * (row // 241)) mod 256."""
+    cols = tile.x * size + np.arange(size)
+    rows = tile.y * size + np.arange(size)
+    c, r = np.meshgrid(cols, rows)
+    return np.stack([c % 251, r % 241, (c // 251 + 3 * (r // 241)) % 256], -1).astype(np.uint8)
+
+
+def expected_pattern(transform, width: int, height: int, zoom: int, size: int = 256) -> np.ndarray:
+    """The pattern (3, height, width) a correctly georeferenced EPSG:3857 raster of pattern tiles
+    at ``zoom`` holds (sampled at pixel centres)."""
+    res = mercator_m_per_px(zoom, size)
+    xs = transform.c + (np.arange(width) + 0.5) * transform.a
+    ys = transform.f + (np.arange(height) + 0.5) * transform.e
+    c = np.floor((xs + ORIGIN_SHIFT) / res).astype(np.int64)
+    r = np.floor((ORIGIN_SHIFT - ys) / res).astype(np.int64)
+    c, r = np.meshgrid(c, r)
+    return np.stack([c % 251, r % 241, (c // 251 + 3 * (r // 241)) % 256], 0).astype(np.uint8)
