@@ -26,10 +26,8 @@ from pathlib import Path
 import mercantile
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from conftest import expected_pattern, pattern_rgb  # noqa: E402
-
-from geotiles.imaging import encode_jpeg  # noqa: E402
+from geotiles.imaging import encode_jpeg
+from geotiles.sources import expected_pattern, pattern_rgb
 
 ZOOM = 16
 LON0, LAT0 = 31.20, 30.00
@@ -58,9 +56,9 @@ def georef_error(path: str) -> dict:
     """
     import rasterio
 
-    from geotiles.tilemath import ORIGIN_SHIFT, mercator_resolution
+    from geotiles.tilemath import ORIGIN_SHIFT, mercator_m_per_px
 
-    res = mercator_resolution(ZOOM)
+    res = mercator_m_per_px(ZOOM)
     with rasterio.open(path) as ds:
         t = ds.transform
         data = ds.read(indexes=[1, 2, 3], window=((64, 192), (64, 192))).astype(int)
@@ -125,7 +123,7 @@ def main() -> None:
         ul = mercantile.bounds(t0)
         bbox_small = (ul.west + 1e-7, lr.south + 1e-7, lr.east - 1e-7, ul.north - 1e-7)
         port = 8765
-        srv = subprocess.Popen([sys.executable, "-m", "geotiles", "serve", str(tmp / "tiles"), "--port", str(port)],
+        srv = subprocess.Popen([sys.executable, "-m", "catalog", "serve", str(tmp / "tiles"), "--port", str(port)],
                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
         srv.stdout.readline()
         template = f"http://127.0.0.1:{port}/{{z}}/{{x}}/{{y}}.jpg"

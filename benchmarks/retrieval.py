@@ -22,8 +22,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-import rasterio
 import torch
+from rasterio.windows import Window
+
+from geotiles.maps import DistrictMap
 
 
 def rss_mb() -> float:
@@ -95,9 +97,8 @@ def main() -> None:
             slug = path.name[: -len("-reference.tif")]
             t = time.perf_counter()
             s = build_store(path, work / f"{slug}.h5", b, district=slug, overwrite=True)
-            m = {"reference": path}
-            with rasterio.open(m["reference"]) as ds:
-                shape = [ds.width, ds.height]
+            with DistrictMap(path) as dm:
+                shape = [dm.width, dm.height]
             out["districts"][slug] = {"map_px": shape, "windows": s.patches, "seconds": round(time.perf_counter() - t, 1),
                                       "store_mb": round(s.path.stat().st_size / 2 ** 20, 1), "rss_mb_so_far": round(rss_mb())}
         out["peak_rss_mb"] = round(rss_mb())
@@ -110,13 +111,13 @@ def main() -> None:
     dense = build_store(ref, tmp / "dense.h5", b, district="heliopolis")
     t_dense = time.perf_counter() - t
     g = Grid(500, 224, 16)
-    with FeatureStore(dense.path) as st, rasterio.open(ref) as ds:
+    with FeatureStore(dense.path) as st, DistrictMap(ref) as m:
         rng = np.random.default_rng(0)
         pick = rng.choice(len(st), min(a.patch_sample, len(st)), replace=False)
         t = time.perf_counter()
-        per = patch_features(b, ds, g, "block4_pool", st.cells[pick]).astype(np.float32)
+        per = patch_features(b, m, g, "block4_pool", st.cells[pick]).astype(np.float32)
         t_patch_each = (time.perf_counter() - t) / len(pick)
-        fmap = dense_features(b, ds, g, "block4_pool")
+        fmap = dense_features(b, m, g, "block4_pool")
         n = g.window_cells
         cos = [float(np.dot(fmap[:, r:r + n, c:c + n].astype(np.float32).ravel(), p.ravel())
                      / np.linalg.norm(fmap[:, r:r + n, c:c + n].astype(np.float32)) / np.linalg.norm(p))
@@ -155,8 +156,9 @@ def main() -> None:
                                    "seconds_per_query": round(r["seconds_per_query"], 2)}
     out["retrieval"] = ev
 
-    with FeatureStore(dense.path) as st, Locator([st], b) as loc, rasterio.open(qry) as ds:
-        img = ds.read((1, 2, 3), window=((100, 600), (100, 600))).transpose(1, 2, 0)
+    with FeatureStore(dense.path) as st, Locator([st], b) as loc, DistrictMap(qry) as m:
+        rgb, _ = m.read(Window(100, 100, 500, 500))
+        img = rgb.transpose(1, 2, 0).copy()
         gsd = float(st.meta["ground_m_per_px"])
         loc.locate(img, gsd, 0.0)
         ts, tb = [], []
@@ -188,10 +190,10 @@ def main() -> None:
         hits.append(i[0])
     import faiss
 
-    from localize.featurestore import _faiss_bytes
+    from localize.featurestore import faiss_index_bytes
 
     t = time.perf_counter()
-    index = faiss.deserialize_index(_faiss_bytes(big, "ivf", True))
+    index = faiss.deserialize_index(faiss_index_bytes(big, "ivf", True))
     t_train = time.perf_counter() - t
     index.nprobe = 16
     t_faiss, agree = [], 0

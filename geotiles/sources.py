@@ -69,10 +69,10 @@ def pattern_rgb(tile: mercantile.Tile, size: int = 256) -> np.ndarray:
 def expected_pattern(transform, width: int, height: int, zoom: int, size: int = 256) -> np.ndarray:
     """The pattern (3, height, width) a correctly georeferenced EPSG:3857 raster of pattern tiles
     at ``zoom`` holds (sampled at pixel centres)."""
-    res = mercator_m_per_px(zoom, size)
+    step = mercator_m_per_px(zoom, size)
     xs = transform.c + (np.arange(width) + 0.5) * transform.a
     ys = transform.f + (np.arange(height) + 0.5) * transform.e
-    c = np.floor((xs + ORIGIN_SHIFT) / res).astype(np.int64)
-    r = np.floor((ORIGIN_SHIFT - ys) / res).astype(np.int64)
+    c = np.floor((xs + ORIGIN_SHIFT) / step).astype(np.int64)
+    r = np.floor((ORIGIN_SHIFT - ys) / step).astype(np.int64)
     c, r = np.meshgrid(c, r)
     return np.stack([c % 251, r % 241, (c // 251 + 3 * (r // 241)) % 256], 0).astype(np.uint8)

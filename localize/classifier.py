@@ -235,18 +235,35 @@ def train_classifier(backbone: Backbone, train: str | Path | Sequence[str | Path
             "val_accuracy": hist.get("val_accuracy"), "fine_tuned": None}
     clf = DistrictClassifier(head, meta)
     if fine_tune:
-        clf, tune_hist = _fine_tune(backbone, clf, train, val, split, views, seed, tune_epochs, progress)
+        data = TrainingData(train, val, split, views, seed)
+        clf, tune_hist = _fine_tune(backbone, clf, data, epochs=tune_epochs, progress=progress)
         hist.update(tune_hist)
         clf.meta.update({"fine_tuned": "block5", "tune_epochs": tune_epochs, **tune_hist})
     return clf, hist
 
 
-def _fine_tune(backbone, clf, train, val, split, views, seed, epochs, progress):
+@dataclass(frozen=True)
+class TrainingData:
+    """What a classifier trains on: patch file(s), validation patches (or the training file's
+    validation split when ``split`` is ``"train"``), augmented views per patch, and the seed."""
+
+    train: Path | list[Path]
+    val: str | Path | None
+    split: str | None
+    views: int
+    seed: int
+
+
+def _fine_tune(backbone: Backbone, clf: DistrictClassifier, data: TrainingData, *, epochs: int,
+               progress=None) -> tuple[DistrictClassifier, dict]:
+    """Retrain VGG16's last conv block with the head on cached block4_pool maps (Adam)."""
+    seed, val = data.seed, data.val
+
     def maps(path, sp, v=0):
         return backbone_features(backbone, path, "block4_pool", split=sp, view=v, seed=seed, pooled=False,
                                  progress=progress and (lambda d, t: progress(f"block4 maps (view {v})", d, t)))
 
-    xs, ys = zip(*[maps(train, split, v)[:2] for v in range(views + 1)])
+    xs, ys = zip(*[maps(data.train, data.split, v)[:2] for v in range(data.views + 1)])
     x, y = torch.from_numpy(np.concatenate(xs)), torch.from_numpy(np.concatenate(ys))
     tail = copy.deepcopy(nn.Sequential(*backbone.module.features[VGG16_LAST_BLOCK:]))
     for p in tail.parameters():
@@ -279,8 +296,8 @@ def _fine_tune(backbone, clf, train, val, split, views, seed, epochs, progress):
     out = DistrictClassifier(head, dict(clf.meta), tuned)
     out.meta["backbone"] = with_tuned(backbone, tuned).describe()
     hist = {"tune_loss": losses}
-    if val is not None or split == "train":
-        xv, yv, vclasses = maps(val or train, None if val else "val")
+    if val is not None or data.split == "train":
+        xv, yv, vclasses = maps(val or data.train, None if val else "val")
         yv = relabel(yv, vclasses, clf.classes)
         with torch.no_grad():
             pv = head(tail(torch.from_numpy(xv).float()).mean(dim=(2, 3))).argmax(1).numpy()

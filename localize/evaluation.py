@@ -53,12 +53,15 @@ def summarize(errors: Sequence[float]) -> dict:
 
 @dataclass
 class DistrictErrors:
-    """Errors in metres of one district's queries."""
+    """One district's queries: errors in metres, whether the right district won, their positions
+    (GeoJSON features) and seconds per query."""
 
     retrieval: list[float] = field(default_factory=list)
     refined: list[float] = field(default_factory=list)
     upper_left: list[float] = field(default_factory=list)
     district_ok: list[bool] = field(default_factory=list)
+    features: list[dict] = field(default_factory=list)
+    seconds: list[float] = field(default_factory=list)
 
     def row(self, store: FeatureStore, refine: bool) -> dict:
         row = {"retrieval": summarize(self.retrieval), "upper_left_error_m": summarize(self.upper_left),
@@ -69,14 +72,14 @@ class DistrictErrors:
         return row
 
 
-def _evaluate_district(loc: Locator, store: FeatureStore, query_map: str | Path, per_district: int, seed: int,
-                       refine: bool, features: list[dict], times: list[float]) -> DistrictErrors:
-    """Localize one district's query windows; appends their positions to ``features``."""
+def _evaluate_district(loc: Locator, store: FeatureStore, query_map: str | Path, *, per_district: int, seed: int,
+                       refine: bool) -> DistrictErrors:
+    """Localize one district's query windows against ``loc``."""
     errs = DistrictErrors()
     for q in query_windows(query_map, store.grid.window_px, per_district, seed):
         t0 = time.perf_counter()
         cands = loc.locate(q.rgb, q.gsd_m, heading_deg=0.0)
-        times.append(time.perf_counter() - t0)
+        errs.seconds.append(time.perf_counter() - t0)
         best, top = cands[0], max(cands, key=lambda c: c.score)  # refined winner, retrieval's own
         tlon, tlat = q.centre_lonlat()
         errs.district_ok.append(best.district == store.district)
@@ -86,7 +89,7 @@ def _evaluate_district(loc: Locator, store: FeatureStore, query_map: str | Path,
         errs.upper_left.append(feat["properties"]["upper_left_error_m"])
         if refine:
             errs.refined.append(feat["properties"]["error_m"])
-        features.append(feat)
+        errs.features.append(feat)
     return errs
 
 
@@ -97,8 +100,6 @@ def evaluate_retrieval(pairs: Sequence[tuple[str | Path, str | Path]], backbone:
     stores = [FeatureStore(s) for s, _ in pairs]
     res: dict = {"districts": {}, "top_k": top_k, "refine": refine, "per_district": per_district, "seed": seed,
                  "two_stage": classifier is not None}
-    features: list[dict] = []
-    times: list[float] = []
     everything = DistrictErrors()
     # with a classifier, the district is chosen among every store; without, each query is
     # searched in its own district's store (the paper's second stage)
@@ -107,7 +108,7 @@ def evaluate_retrieval(pairs: Sequence[tuple[str | Path, str | Path]], backbone:
         for (_, qpath), store in zip(pairs, stores):
             loc = shared or Locator([store], backbone, top_k=top_k, refine=refine)
             try:
-                errs = _evaluate_district(loc, store, qpath, per_district, seed, refine, features, times)
+                errs = _evaluate_district(loc, store, qpath, per_district=per_district, seed=seed, refine=refine)
             finally:
                 if shared is None:
                     loc.close()
@@ -115,6 +116,8 @@ def evaluate_retrieval(pairs: Sequence[tuple[str | Path, str | Path]], backbone:
             res["districts"][store.district] = row
             everything.retrieval += errs.retrieval
             everything.refined += errs.refined
+            everything.features += errs.features
+            everything.seconds += errs.seconds
             if log:
                 msg = f"{store.district}: retrieval median {row['retrieval'].get('median_m', float('nan')):.1f} m"
                 if refine:
@@ -125,9 +128,9 @@ def evaluate_retrieval(pairs: Sequence[tuple[str | Path, str | Path]], backbone:
             shared.close()
     res["all"] = {"retrieval": summarize(everything.retrieval),
                   **({"refined": summarize(everything.refined)} if refine else {})}
-    res["seconds_per_query"] = float(np.mean(times)) if times else None
+    res["seconds_per_query"] = float(np.mean(everything.seconds)) if everything.seconds else None
     res["store"] = {k: stores[0].meta[k] for k in ("tap", "window_px", "stride_px", "descriptor", "mode")}
-    return {"results": res, "positions": feature_collection(features)}
+    return {"results": res, "positions": feature_collection(everything.features)}
 
 
 def markdown_table(res: dict, title: str) -> str:

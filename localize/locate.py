@@ -67,7 +67,7 @@ def to_network(image: np.ndarray, gsd_m: float, store: FeatureStore, heading_deg
     if not gsd_m > 0:
         raise QueryError(f"ground sampling distance must be > 0 m, got {gsd_m}")
     g = store.grid
-    map_gsd = float(store.meta["ground_m_per_px"])
+    map_gsd_m = float(store.meta["ground_m_per_px"])
     h, w = image.shape[:2]
     if heading_deg:
         # the image's up points to heading_deg: turn it clockwise by that angle to put north up
@@ -79,7 +79,7 @@ def to_network(image: np.ndarray, gsd_m: float, store: FeatureStore, heading_deg
         image = image[(h - keep) // 2:(h - keep) // 2 + keep, (w - keep) // 2:(w - keep) // 2 + keep]
         h, w = image.shape[:2]
     side_m = min(h, w) * gsd_m
-    need_m = g.window_px * map_gsd
+    need_m = g.window_px * map_gsd_m
     if side_m < 0.97 * need_m:
         raise QueryError(f"the query covers {side_m:.0f} m, the store's windows {need_m:.0f} m: "
                          "use a store built with a smaller --window, or a wider image")

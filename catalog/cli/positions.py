@@ -70,7 +70,8 @@ def index_cmd(map_path, output, window, stride, tap, mode, descriptor, dims, fai
 @stores_option
 @classifier_option
 @click.argument("images", nargs=-1, required=True, type=existing_file())
-@click.option("--gsd", type=click.FloatRange(min=0, min_open=True), default=None, help="Ground metres per image pixel.")
+@click.option("--gsd", "gsd_m", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Ground metres per image pixel [default: a GeoTIFF's own].")
 @click.option("--altitude", type=click.FloatRange(min=0, min_open=True), default=None, help="Height above ground, m.")
 @click.option("--fov", type=click.FloatRange(0, 180, min_open=True, max_open=True), default=None,
               help="Horizontal field of view, degrees.")
@@ -83,7 +84,7 @@ def index_cmd(map_path, output, window, stride, tap, mode, descriptor, dims, fai
 @weights_option
 @output_option
 @overwrite_option
-def locate_cmd(stores, model_path, images, gsd, altitude, fov, heading, top_k, refine, footprint, backbone, weights,
+def locate_cmd(stores, model_path, images, gsd_m, altitude, fov, heading, top_k, refine, footprint, backbone, weights,
                output, overwrite):
     """Localize IMAGES (GeoTIFF, PNG, JPEG) and write their positions as RFC 7946 GeoJSON."""
     from geotiles.files import check_output_path
@@ -103,7 +104,7 @@ def locate_cmd(stores, model_path, images, gsd, altitude, fov, heading, top_k, r
     feats = []
     with Locator(opened, b, clf, top_k=top_k, refine=refine) as loc:
         for p in images:
-            q = read_query(p, gsd, altitude, fov)
+            q = read_query(p, gsd_m, altitude, fov)
             best = loc.locate(q.rgb, q.gsd_m, heading)[0]
             feat = loc.position(best, q, image=str(p))
             feats.append(feat)

@@ -166,8 +166,11 @@ class SceneBuilder:
             cv2.polylines(mask, [q], True, 1, thickness=max(1, int(round(2 * clearance))), shift=2)
         return not (mask & region).any()
 
-    def building(self, cx, cy, w, h, angle, height, clearance=1.0, colour=None, jitter=0.0, era=None,
+    def building(self, cx, cy, w, h, angle, height, clearance=1.0, *, colour=None, jitter=0.0, era=None,
                  block: bool = True) -> bool:
+        """Place a w x h m building turned by ``angle`` degrees, ``height`` m tall, unless it would come
+        within ``clearance`` m of something placed; returns whether it was placed. Unless ``era`` is
+        given, 8% are demolished before the query imagery."""
         pts = rect(cx, cy, w, h, angle)
         if jitter:
             pts = pts + self.rng.normal(0, jitter, pts.shape)
@@ -180,7 +183,7 @@ class SceneBuilder:
             self.block(pts, 0)
         return True
 
-    def circle(self, x, y, r, colour: Colour, above: bool = True, height: float = 0.0, era: int = 0,
+    def circle(self, x, y, r, colour: Colour, *, above: bool = True, height: float = 0.0, era: int = 0,
                block: bool = False) -> None:
         self.scene.circles.append(Circle(x, y, r, tuple(colour), above, height, era))
         if block:
