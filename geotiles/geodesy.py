@@ -83,18 +83,9 @@ def feature_collection(features: list[dict]) -> dict:
     return {"type": "FeatureCollection", "features": features}
 
 
-def footprint(crs: Any, transform, col: float, row: float, size_px: float, heading_deg: float = 0.0,
-              points_per_side: int = 4) -> dict:
-    """The ground polygon (GeoJSON, lon/lat) of a square window at upper-left (col, row) map px,
-    rotated by ``heading_deg`` about its centre; edges densified so it stays true after projection."""
-    t = np.linspace(0, 1, points_per_side, endpoint=False)
-    unit = np.concatenate([np.stack([t, np.zeros_like(t)], 1), np.stack([np.ones_like(t), t], 1),
-                           np.stack([1 - t, np.ones_like(t)], 1), np.stack([np.zeros_like(t), 1 - t], 1)])
-    a = np.radians(heading_deg)
-    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
-    pts = (unit - 0.5) @ rot.T * size_px + [col + size_px / 2, row + size_px / 2]
-    x, y = transform @ (pts[:, 0], pts[:, 1])
-    lon, lat = to_lonlat(crs, x, y)
+def polygon(lon, lat) -> dict:
+    """A GeoJSON Polygon from one ring of vertices (lon, lat degrees): closed, and counter-clockwise
+    as RFC 7946 wants an exterior ring."""
     ring = [[float(a), float(b)] for a, b in zip(lon, lat)]
     ring.append(ring[0])
     if _signed_area(ring) < 0:

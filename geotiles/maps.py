@@ -23,8 +23,10 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import rasterio
@@ -34,7 +36,7 @@ from rasterio.enums import MaskFlags, Resampling
 from rasterio.windows import Window
 
 from .errors import RasterError
-from .geodesy import ground_m_per_px, to_lonlat
+from .geodesy import ground_m_per_px, polygon, to_lonlat
 
 #: How a GeoTIFF marks its invalid pixels.
 MASK_KINDS = ("none", "nodata", "alpha", "internal")
@@ -42,6 +44,52 @@ RGB = (1, 2, 3)
 _EPS = 1e-6
 #: Map rows read at once when a whole-map mask is summarised, so memory stays bounded.
 _BAND_ROWS = 1024
+
+
+@dataclass(frozen=True)
+class Georef:
+    """Where the pixels of a raster grid lie: pixel positions (col, row) to map x/y and lon/lat.
+
+    The one implementation every stage uses, for a district map (:attr:`DistrictMap.georef`),
+    a feature store's map, and a georeferenced query image.
+    """
+
+    crs: Any
+    transform: Affine
+
+    def xy(self, col, row) -> tuple[np.ndarray, np.ndarray]:
+        """Map-CRS coordinates of pixel positions (col, row), element-wise."""
+        x, y = self.transform @ (np.asarray(col, np.float64), np.asarray(row, np.float64))
+        return np.asarray(x), np.asarray(y)
+
+    def lonlat(self, col, row) -> tuple[np.ndarray, np.ndarray]:
+        """(lon, lat) degrees of pixel positions (col, row), element-wise."""
+        return to_lonlat(self.crs, *self.xy(col, row))
+
+    def window_centre(self, col, row, size: float) -> tuple[np.ndarray, np.ndarray]:
+        """Map-CRS centre of square windows of ``size`` px at upper-left (col, row)."""
+        return self.xy(np.asarray(col, np.float64) + size / 2, np.asarray(row, np.float64) + size / 2)
+
+    def window_transform(self, window: Window) -> Affine:
+        """The geotransform of a window (its upper-left pixel at the window's corner)."""
+        return rasterio.windows.transform(window, self.transform)
+
+    def gsd_m(self, col: float, row: float) -> float:
+        """True ground metres per pixel at pixel (col, row) (geodesic, WGS84)."""
+        return ground_m_per_px(self.crs, self.transform, col, row)
+
+    def footprint(self, col: float, row: float, size_px: float, heading_deg: float = 0.0,
+                  points_per_side: int = 4) -> dict:
+        """The ground polygon (GeoJSON, lon/lat) of a square window of ``size_px`` at upper-left
+        (col, row), turned by ``heading_deg`` about its centre; edges densified so it stays true
+        after projection."""
+        t = np.linspace(0, 1, points_per_side, endpoint=False)
+        unit = np.concatenate([np.stack([t, np.zeros_like(t)], 1), np.stack([np.ones_like(t), t], 1),
+                               np.stack([1 - t, np.ones_like(t)], 1), np.stack([np.zeros_like(t), 1 - t], 1)])
+        a = np.radians(heading_deg)
+        rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        pts = (unit - 0.5) @ rot.T * size_px + [col + size_px / 2, row + size_px / 2]
+        return polygon(*self.lonlat(pts[:, 0], pts[:, 1]))
 
 
 def default_district_name(path: str | Path) -> str:
@@ -83,6 +131,7 @@ class DistrictMap:
         self._ds = ds
         self.crs = ds.crs
         self.transform: Affine = ds.transform
+        self.georef = Georef(ds.crs, ds.transform)
         self.width: int = ds.width
         self.height: int = ds.height
         flags = set(ds.mask_flag_enums[0])
@@ -131,24 +180,20 @@ class DistrictMap:
     @cached_property
     def gsd_m(self) -> float:
         """True ground metres per pixel at the map's centre (geodesic, WGS84)."""
-        return ground_m_per_px(self.crs, self.transform, self.width / 2, self.height / 2)
+        return self.georef.gsd_m(self.width / 2, self.height / 2)
 
+    # pixel positions to coordinates: see :class:`Georef`
     def xy(self, col, row) -> tuple[np.ndarray, np.ndarray]:
-        """Map-CRS coordinates of pixel positions (col, row), element-wise."""
-        x, y = self.transform @ (np.asarray(col, np.float64), np.asarray(row, np.float64))
-        return np.asarray(x), np.asarray(y)
+        return self.georef.xy(col, row)
 
     def lonlat(self, col, row) -> tuple[np.ndarray, np.ndarray]:
-        """(lon, lat) degrees of pixel positions (col, row), element-wise."""
-        return to_lonlat(self.crs, *self.xy(col, row))
-
-    def window_transform(self, window: Window) -> Affine:
-        """The geotransform of a window of the map (its upper-left pixel at the window's corner)."""
-        return rasterio.windows.transform(window, self.transform)
+        return self.georef.lonlat(col, row)
 
     def window_centre(self, col, row, size: float) -> tuple[np.ndarray, np.ndarray]:
-        """Map-CRS centre of square windows of ``size`` px at upper-left (col, row)."""
-        return self.xy(np.asarray(col, np.float64) + size / 2, np.asarray(row, np.float64) + size / 2)
+        return self.georef.window_centre(col, row, size)
+
+    def window_transform(self, window: Window) -> Affine:
+        return self.georef.window_transform(window)
 
     # -- pixels -------------------------------------------------------------------
     def _inside(self, w: Window, out_h: int, out_w: int) -> tuple[Window, slice, slice] | None:

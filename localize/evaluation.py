@@ -20,7 +20,7 @@ from rasterio.windows import Window
 
 from geotiles.files import atomic_write_text
 from geotiles.geodesy import feature_collection, geodesic_m, write_geojson
-from geotiles.maps import DistrictMap
+from geotiles.maps import DistrictMap, Georef
 from geotiles.samplers import RandomSampler
 
 from .backbones import Backbone
@@ -38,7 +38,8 @@ def query_windows(path: str | Path, window: int, count: int, seed: int = 0,
     with DistrictMap(path) as m:
         got = RandomSampler(window=window, count=count, seed=seed, max_masked=max_masked).sample(m.valid_mask())
         for r, c, img, _ in m.windows(got.positions, window):
-            yield QueryImage(img, m.gsd_m, f"{m.path.name}@{c},{r}", m.crs, m.window_transform(Window(c, r, window, window)))
+            yield QueryImage(img, m.gsd_m, f"{m.path.name}@{c},{r}",
+                             Georef(m.crs, m.window_transform(Window(c, r, window, window))))
 
 
 def summarize(errors: Sequence[float]) -> dict:

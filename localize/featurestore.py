@@ -35,7 +35,7 @@ from affine import Affine
 
 from geotiles.errors import InvalidParameter
 from geotiles.files import atomic_output, check_output_path
-from geotiles.maps import DistrictMap
+from geotiles.maps import DistrictMap, Georef
 from geotiles.samplers import MIN_WINDOW_PX
 
 from .backbones import Backbone, check_compatible
@@ -311,6 +311,7 @@ class FeatureStore:
             raise StoreError(f"{self.path} is inconsistent: datasets of different lengths")
         self.backbone = json.loads(self.meta["backbone"])
         self.transform = Affine.from_gdal(*self.meta["transform"])
+        self.georef = Georef(self.meta["crs"], self.transform)  # of the store's district map
         self._faiss = None
         self._sq: np.ndarray | None = None  # squared norms, for flat L2 search
         if raw is not None:

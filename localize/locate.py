@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import torch
 
-from geotiles.geodesy import footprint, geodesic_m, point_feature, to_lonlat
+from geotiles.geodesy import geodesic_m, point_feature
 from geotiles.maps import DistrictMap
 
 from .backbones import Backbone
@@ -219,21 +219,21 @@ class Locator:
     def _move(store: FeatureStore, c: Candidate, col: float, row: float) -> None:
         g = store.grid
         c.col, c.row = col, row
-        c.x, c.y = store.transform @ (col + g.window_px / 2, row + g.window_px / 2)
-        lon, lat = to_lonlat(store.meta["crs"], c.x, c.y)
-        c.lon, c.lat = float(lon), float(lat)
+        x, y = store.georef.window_centre(col, row, g.window_px)
+        lon, lat = store.georef.lonlat(col + g.window_px / 2, row + g.window_px / 2)
+        c.x, c.y, c.lon, c.lat = float(x), float(y), float(lon), float(lat)
 
     def footprint(self, c: Candidate) -> dict:
         """The candidate's ground polygon (lon/lat)."""
         s = self.stores[c.district]
-        return footprint(s.meta["crs"], s.transform, c.col, c.row, s.grid.window_px, c.heading_deg)
+        return s.georef.footprint(c.col, c.row, s.grid.window_px, c.heading_deg)
 
     def upper_left_error_m(self, c: Candidate, query: QueryImage) -> float:
         """The paper's error: metres between the true and the predicted upper-left corner of the
         store's window (the centred part of a north-up georeferenced query that the window covers)."""
         s = self.stores[c.district]
         tlon, tlat = query.centred_upper_left_lonlat(s.grid.window_px * float(s.meta["ground_m_per_px"]))
-        plon, plat = to_lonlat(s.meta["crs"], *(s.transform @ (c.col, c.row)))
+        plon, plat = s.georef.lonlat(c.col, c.row)
         return float(geodesic_m(tlon, tlat, plon, plat))
 
     def position(self, c: Candidate, query: QueryImage, **extra) -> dict:

@@ -11,11 +11,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from geotiles.geodesy import to_lonlat
+from geotiles.maps import Georef
 
 from .errors import QueryError
 
@@ -30,17 +29,16 @@ def gsd_from_camera(altitude_m: float, fov_deg: float, width_px: int) -> float:
 @dataclass
 class QueryImage:
     """An image to localize: RGB (H, W, 3) uint8, its ground metres per pixel, and, for a
-    georeferenced image, its CRS and geotransform (the truth)."""
+    georeferenced image, where its pixels lie (the truth)."""
 
     rgb: np.ndarray
     gsd_m: float
     name: str = ""
-    crs: Any = None
-    transform: Any = None
+    georef: Georef | None = None
 
     @property
     def georeferenced(self) -> bool:
-        return self.crs is not None and self.transform is not None
+        return self.georef is not None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -48,9 +46,9 @@ class QueryImage:
 
     def lonlat(self, col: float, row: float) -> tuple[float, float]:
         """(lon, lat) of an image pixel position (georeferenced images only)."""
-        if not self.georeferenced:
+        if self.georef is None:
             raise QueryError(f"{self.name or 'the query'} is not georeferenced: it has no true position")
-        lon, lat = to_lonlat(self.crs, *(self.transform @ (col, row)))
+        lon, lat = self.georef.lonlat(col, row)
         return float(lon), float(lat)
 
     def centre_lonlat(self) -> tuple[float, float]:
@@ -87,8 +85,7 @@ def read_query(path: str | Path, gsd_m: float | None = None, altitude_m: float |
         try:
             with DistrictMap(path) as m:
                 rgb, _ = m.read()
-                q = QueryImage(np.ascontiguousarray(rgb.transpose(1, 2, 0)), gsd_m or m.gsd_m, str(path), m.crs,
-                               m.transform)
+                q = QueryImage(np.ascontiguousarray(rgb.transpose(1, 2, 0)), gsd_m or m.gsd_m, str(path), m.georef)
         except RasterError as exc:
             if "no georeferencing" not in str(exc):
                 raise QueryError(f"cannot read {path}: {exc}") from exc

@@ -11,7 +11,7 @@ import pytest
 import rasterio
 from rasterio.windows import Window
 
-from geotiles.geodesy import footprint, geodesic_m, to_lonlat
+from geotiles.geodesy import geodesic_m, to_lonlat
 from geotiles.maps import DistrictMap
 from geotiles.synthetic import SyntheticCity
 from localize.backbones import load_backbone
@@ -240,7 +240,7 @@ def test_cli_locate_writes_rfc7946(store, maps, tmp_path, run_dus):
 
 def test_footprint_side_in_ground_metres(store):
     with FeatureStore(store) as st:
-        fp = footprint(st.meta["crs"], st.transform, 0, 0, 500)
+        fp = st.georef.footprint(0, 0, 500)
         ring = np.array(fp["coordinates"][0])
         side = geodesic_m(ring[0, 0], ring[0, 1], ring[4, 0], ring[4, 1])
         assert side == pytest.approx(500 * float(st.meta["ground_m_per_px"]), rel=5e-3)
