@@ -188,10 +188,19 @@ class Backbone:
     def features(self, images: torch.Tensor, tap: str | None = None) -> torch.Tensor:
         """Feature maps (N, C, h, w) of uint8 RGB images (N, 3, H, W)."""
         tap = tap or self.default_tap
+        return self.multi_features(images, (tap,))[tap]
+
+    @torch.no_grad()
+    def multi_features(self, images: torch.Tensor, taps: tuple[str, ...]) -> dict[str, torch.Tensor]:
+        """Feature maps of several taps from one forward pass: {tap: (N, C, h, w)}."""
+        unknown = [t for t in taps if t not in self.taps]
+        if unknown:
+            raise UnknownBackbone(f"{self.name} has no tap {unknown[0]!r}: use one of {', '.join(self.taps)}")
         x = self.preprocessing(images)
         if self.name == "vgg16":
-            return self.module(x, (self.taps[tap],))[self.taps[tap]]
-        return self.module.extract_features(x)
+            out = self.module(x, tuple(self.taps[t] for t in taps))
+            return {t: out[self.taps[t]] for t in taps}
+        return {t: self.module.extract_features(x) for t in taps}
 
 
 def check_compatible(recorded: dict, backbone: Backbone) -> None:

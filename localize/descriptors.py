@@ -20,7 +20,7 @@ import numpy as np
 from .errors import StoreError
 from .registry import DESCRIPTORS
 
-__all__ = ["DESCRIPTORS", "CompactCodec", "box_pool", "flat", "pool_grid"]
+__all__ = ["DESCRIPTORS", "CompactCodec", "box_pool", "flat", "pool_grid", "whitened_pca"]
 
 
 def pool_grid(maps: np.ndarray, grid: int) -> np.ndarray:
@@ -47,7 +47,7 @@ def _l2(x: np.ndarray) -> np.ndarray:
     return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
 
 
-def _pca(x: np.ndarray, dims: int, shrink: float) -> tuple[np.ndarray, np.ndarray]:
+def whitened_pca(x: np.ndarray, dims: int, shrink: float) -> tuple[np.ndarray, np.ndarray]:
     """Mean and whitening projection (D, dims); eigenvalues are shrunk towards their mean
     by ``shrink`` so small, noisy directions are not blown up."""
     mean = x.mean(0, dtype=np.float64).astype(np.float32)
@@ -84,11 +84,11 @@ class CompactCodec:
         if len(cells) > 50_000:
             cells = cells[rng.choice(len(cells), 50_000, replace=False)]
         cell_dims = min(cell_dims, cells.shape[1])
-        cm, cp = _pca(cells, cell_dims, shrink)
+        cm, cp = whitened_pca(cells, cell_dims, shrink)
         codec = cls(grid, cm, cp, np.zeros(0, np.float32), np.zeros((0, 0), np.float32))
         z = codec._stage1(pooled)
         dims = min(dims, z.shape[1], max(1, len(z) - 1))
-        codec.mean, codec.proj = _pca(z, dims, shrink)
+        codec.mean, codec.proj = whitened_pca(z, dims, shrink)
         return codec
 
     def _stage1(self, pooled: np.ndarray) -> np.ndarray:

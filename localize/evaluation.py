@@ -12,34 +12,104 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+import math
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
+from affine import Affine
 from rasterio.windows import Window
 
-from geotiles.files import atomic_write_text
+from geotiles.files import atomic_output, atomic_write_text
 from geotiles.geodesy import feature_collection, geodesic_m, write_geojson
 from geotiles.maps import DistrictMap, Georef
 from geotiles.samplers import RandomSampler
 
 from .backbones import Backbone
+from .errors import QueryError
 from .featurestore import FeatureStore
 from .locate import Locator
 from .queries import QueryImage
+from .registry import ROTATE_MODES
 
-RECALL_M = (25, 50, 100)
+#: Recall is reported within these distances (metres).
+RECALL_M = (10, 25, 50, 100)
+#: A position counts as right within this many metres (for precision and recall by confidence).
+RIGHT_M = 25.0
+CONFIDENCE_THRESHOLDS = (0.0, 0.2, 0.4, 0.6, 0.8)
 
 
-def query_windows(path: str | Path, window: int, count: int, seed: int = 0,
-                  max_masked: float = 0.0) -> Iterator[QueryImage]:
-    """``count`` seeded random windows of ``window`` px of a query map, fully valid by default,
-    each as a georeferenced :class:`QueryImage`."""
+@dataclass(frozen=True)
+class Protocol:
+    """How query windows are posed: ``rotate`` (see :data:`localize.registry.ROTATE_MODES`), the
+    heading tolerance of ``tolerance`` mode (degrees), and the largest GSD error told (a fraction).
+
+    Turned or mis-scaled queries are cut wider than the store's window, sqrt(2) windows (707 m
+    for 500 m windows; the paper's 333 m / 94 degree camera covers 714 m), so a north-up
+    window fits inside at any heading.
+    """
+
+    rotate: str = "none"
+    heading_tolerance_deg: float = 15.0
+    scale_error: float = 0.0
+
+    def check(self) -> None:
+        if self.rotate not in ROTATE_MODES:
+            raise QueryError(f"unknown rotate mode {self.rotate!r}: use one of {', '.join(ROTATE_MODES)}")
+        if not 0 <= self.heading_tolerance_deg <= 180:
+            raise QueryError(f"heading tolerance must lie in [0, 180] degrees, got {self.heading_tolerance_deg}")
+        if not 0 <= self.scale_error < 0.5:
+            raise QueryError(f"scale error must lie in [0, 0.5), got {self.scale_error}")
+
+    @property
+    def wide(self) -> bool:
+        return self.rotate != "none" or self.scale_error > 0
+
+
+@dataclass
+class PosedQuery:
+    """A query window and what the locator is told of it: its heading (None: unknown), the
+    tolerances, and its GSD (perhaps wrong); with the truth (heading, GSD)."""
+
+    image: QueryImage
+    true_heading_deg: float
+    told_heading_deg: float | None
+    heading_tolerance_deg: float
+    told_gsd_m: float
+    scale_tolerance: float
+
+
+def query_windows(path: str | Path, window: int, count: int, seed: int = 0, *, protocol: Protocol = Protocol(),
+                  max_masked: float = 0.0) -> Iterator[PosedQuery]:
+    """``count`` seeded random query windows of a query map (fully valid by default), posed as
+    ``protocol`` says, each with its true georeferencing."""
+    protocol.check()
+    side = int(math.ceil(window * math.sqrt(2))) if protocol.wide else window
+    source = 2 * window if protocol.rotate != "none" else side  # room to turn ``side`` px to any heading
+    rng = np.random.default_rng([seed, 1])
     with DistrictMap(path) as m:
-        got = RandomSampler(window=window, count=count, seed=seed, max_masked=max_masked).sample(m.valid_mask())
-        for r, c, img, _ in m.windows(got.positions, window):
-            yield QueryImage(img, m.gsd_m, f"{m.path.name}@{c},{r}",
-                             Georef(m.crs, m.window_transform(Window(c, r, window, window))))
+        got = RandomSampler(window=source, count=count, seed=seed, max_masked=max_masked).sample(m.valid_mask())
+        for r, c, img, _ in m.windows(got.positions, source):
+            heading = float(rng.uniform(0, 360)) if protocol.rotate != "none" else 0.0
+            noise = float(rng.uniform(-1, 1))
+            factor = 1.0 + protocol.scale_error * float(rng.uniform(-1, 1))
+            # the camera's top points to ``heading``: the ground turns the other way in the image
+            turn = cv2.getRotationMatrix2D(((source - 1) / 2, (source - 1) / 2), heading, 1.0)
+            if heading:
+                img = cv2.warpAffine(img, turn, (source, source), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+            o = (source - side) / 2
+            img = np.ascontiguousarray(img[int(o):int(o) + side, int(o):int(o) + side])
+            # image px -> source crop px (corner convention: cv2 rotates about pixel centres)
+            a = Affine(*turn[0], *turn[1])
+            to_source = Affine.translation(0.5, 0.5) @ ~a @ Affine.translation(-0.5, -0.5) @ Affine.translation(o, o)
+            georef = Georef(m.crs, m.window_transform(Window(c, r, source, source)) @ to_source)
+            q = QueryImage(img, m.gsd_m, f"{m.path.name}@{c},{r}", georef)
+            told = {"none": 0.0, "known": heading, "unknown": None,
+                    "tolerance": heading + protocol.heading_tolerance_deg * noise}[protocol.rotate]
+            yield PosedQuery(q, heading, told if told is None else told % 360,
+                             protocol.heading_tolerance_deg if protocol.rotate == "tolerance" else 0.0,
+                             m.gsd_m * factor, protocol.scale_error)
 
 
 def summarize(errors: Sequence[float]) -> dict:
@@ -52,55 +122,103 @@ def summarize(errors: Sequence[float]) -> dict:
             **{f"recall_{m}m": float((e <= m).mean()) for m in RECALL_M}}
 
 
+def by_confidence(errors: Sequence[float], confidences: Sequence[float | None]) -> list[dict]:
+    """Precision (answers kept that are right, within :data:`RIGHT_M`) and recall (right answers
+    kept, of all queries) when only answers of at least each confidence threshold are kept."""
+    e = np.asarray(errors, np.float64)
+    c = np.asarray([-1.0 if v is None else v for v in confidences], np.float64)
+    rows = []
+    for t in CONFIDENCE_THRESHOLDS:
+        kept = c >= t
+        right = kept & (e <= RIGHT_M)
+        rows.append({"threshold": t, "kept": float(kept.mean()) if len(e) else 0.0,
+                     "precision": float(right.sum() / kept.sum()) if kept.any() else None,
+                     "recall": float(right.mean()) if len(e) else 0.0})
+    return rows
+
+
+def _angle_error(a: float, b: float) -> float:
+    return float(abs((a - b + 180.0) % 360.0 - 180.0))
+
+
 @dataclass
 class DistrictErrors:
-    """One district's queries: errors in metres, whether the right district won, their positions
-    (GeoJSON features) and seconds per query."""
+    """One district's queries: errors in metres, whether the right district won, per-query
+    records, their positions (GeoJSON features) and seconds per query."""
 
     retrieval: list[float] = field(default_factory=list)
     refined: list[float] = field(default_factory=list)
     upper_left: list[float] = field(default_factory=list)
     district_ok: list[bool] = field(default_factory=list)
+    queries: list[dict] = field(default_factory=list)
     features: list[dict] = field(default_factory=list)
     seconds: list[float] = field(default_factory=list)
 
-    def row(self, store: FeatureStore, refine: bool) -> dict:
-        row = {"retrieval": summarize(self.retrieval), "upper_left_error_m": summarize(self.upper_left),
-               "district_accuracy": float(np.mean(self.district_ok)) if self.district_ok else None,
-               "store_bytes_per_patch": store.bytes_per_patch, "store_patches": len(store)}
+    def extend(self, other: DistrictErrors) -> None:
+        for f in ("retrieval", "refined", "upper_left", "district_ok", "queries", "features", "seconds"):
+            getattr(self, f).extend(getattr(other, f))
+
+    def row(self, store: FeatureStore | None, refine: bool) -> dict:
+        row = {"retrieval": summarize(self.retrieval),
+               "district_accuracy": float(np.mean(self.district_ok)) if self.district_ok else None}
+        if self.upper_left:
+            row["upper_left_error_m"] = summarize(self.upper_left)
+        if store is not None:
+            row.update(store_bytes_per_patch=store.bytes_per_patch, store_patches=len(store))
         if refine:
             row["refined"] = summarize(self.refined)
+            row["by_confidence"] = by_confidence(self.refined, [q["confidence"] for q in self.queries])
+            if any(q["heading_error_deg"] is not None for q in self.queries):
+                h = [q["heading_error_deg"] for q in self.queries if q["heading_error_deg"] is not None]
+                row["heading_error_deg"] = {"median": float(np.median(h)), "p90": float(np.percentile(h, 90))}
         return row
 
 
 def _evaluate_district(loc: Locator, store: FeatureStore, query_map: str | Path, *, per_district: int, seed: int,
-                       refine: bool) -> DistrictErrors:
+                       refine: bool, protocol: Protocol) -> DistrictErrors:
     """Localize one district's query windows against ``loc``."""
     errs = DistrictErrors()
-    for q in query_windows(query_map, store.grid.window_px, per_district, seed):
+    for pq in query_windows(query_map, store.grid.window_px, per_district, seed, protocol=protocol):
+        q = pq.image
         t0 = time.perf_counter()
-        cands = loc.locate(q.rgb, q.gsd_m, heading_deg=0.0)
+        cands = loc.locate(q.rgb, pq.told_gsd_m, pq.told_heading_deg, heading_tolerance_deg=pq.heading_tolerance_deg,
+                           scale_tolerance=pq.scale_tolerance)
         errs.seconds.append(time.perf_counter() - t0)
         best, top = cands[0], max(cands, key=lambda c: c.score)  # refined winner, retrieval's own
         tlon, tlat = q.centre_lonlat()
         errs.district_ok.append(best.district == store.district)
         # a wrong district is simply far away: the geodesic distance says how far
         errs.retrieval.append(float(geodesic_m(tlon, tlat, top.retrieved_lon, top.retrieved_lat)))
-        feat = loc.position(best, q, retrieval_error_m=errs.retrieval[-1], true_district=store.district)
-        errs.upper_left.append(feat["properties"]["upper_left_error_m"])
+        told = QueryImage(q.rgb, pq.told_gsd_m, q.name, q.georef)
+        feat = loc.position(best, told, retrieval_error_m=errs.retrieval[-1], true_district=store.district,
+                            true_heading_deg=pq.true_heading_deg, told_heading_deg=pq.told_heading_deg,
+                            true_gsd_m=q.gsd_m)
+        props = feat["properties"]
+        if "upper_left_error_m" in props:
+            errs.upper_left.append(props["upper_left_error_m"])
         if refine:
-            errs.refined.append(feat["properties"]["error_m"])
+            errs.refined.append(props["error_m"])
+        heading_error = _angle_error(best.heading_deg, pq.true_heading_deg) if best.refined else None
+        errs.queries.append({
+            "query": q.name, "error_m": props["error_m"], "retrieval_error_m": errs.retrieval[-1],
+            "refined": best.refined, "confidence": best.confidence, "support": best.support,
+            "true_heading_deg": pq.true_heading_deg, "heading_deg": best.heading_deg,
+            "heading_error_deg": heading_error, "true_scale": q.gsd_m / pq.told_gsd_m, "scale": best.scale,
+            "district": best.district, "true_district": store.district,
+        })
         errs.features.append(feat)
     return errs
 
 
 def evaluate_retrieval(pairs: Sequence[tuple[str | Path, str | Path]], backbone: Backbone, *, per_district: int = 20,
-                       top_k: int = 5, refine: bool = True, seed: int = 0, classifier=None,
-                       log: Callable[[str], None] | None = None) -> dict:
-    """Evaluate (store, query map) pairs; returns per-district figures and the predictions as GeoJSON."""
+                       top_k: int = 10, refine: bool = True, seed: int = 0, classifier=None,
+                       protocol: Protocol = Protocol(), log: Callable[[str], None] | None = None) -> dict:
+    """Evaluate (store, query map) pairs; returns per-district figures, per-query records and the
+    predictions as GeoJSON."""
+    protocol.check()
     stores = [FeatureStore(s) for s, _ in pairs]
     res: dict = {"districts": {}, "top_k": top_k, "refine": refine, "per_district": per_district, "seed": seed,
-                 "two_stage": classifier is not None}
+                 "two_stage": classifier is not None, "protocol": asdict(protocol)}
     everything = DistrictErrors()
     # with a classifier, the district is chosen among every store; without, each query is
     # searched in its own district's store (the paper's second stage)
@@ -109,16 +227,14 @@ def evaluate_retrieval(pairs: Sequence[tuple[str | Path, str | Path]], backbone:
         for (_, qpath), store in zip(pairs, stores):
             loc = shared or Locator([store], backbone, top_k=top_k, refine=refine)
             try:
-                errs = _evaluate_district(loc, store, qpath, per_district=per_district, seed=seed, refine=refine)
+                errs = _evaluate_district(loc, store, qpath, per_district=per_district, seed=seed, refine=refine,
+                                          protocol=protocol)
             finally:
                 if shared is None:
                     loc.close()
             row = errs.row(store, refine)
             res["districts"][store.district] = row
-            everything.retrieval += errs.retrieval
-            everything.refined += errs.refined
-            everything.features += errs.features
-            everything.seconds += errs.seconds
+            everything.extend(errs)
             if log:
                 msg = f"{store.district}: retrieval median {row['retrieval'].get('median_m', float('nan')):.1f} m"
                 if refine:
@@ -127,43 +243,74 @@ def evaluate_retrieval(pairs: Sequence[tuple[str | Path, str | Path]], backbone:
     finally:
         if shared is not None:
             shared.close()
-    res["all"] = {"retrieval": summarize(everything.retrieval),
-                  **({"refined": summarize(everything.refined)} if refine else {})}
+    res["all"] = everything.row(None, refine)
+    res["queries"] = everything.queries
     res["seconds_per_query"] = float(np.mean(everything.seconds)) if everything.seconds else None
     res["store"] = {k: stores[0].meta[k] for k in ("tap", "window_px", "stride_px", "descriptor", "mode")}
     return {"results": res, "positions": feature_collection(everything.features)}
 
 
 def markdown_table(res: dict, title: str) -> str:
-    """A table like the paper's Tables 3 and 4: per district, errors in metres."""
+    """A table like the paper's Tables 3 and 4: per district, errors in metres; and, refined,
+    precision and recall by confidence."""
     refined = res.get("refine")
-    head = "| district | mean (m) | median (m) | p90 (m) | recall 25 / 50 / 100 m |"
+    head = "| district | mean (m) | median (m) | p90 (m) | recall 10 / 25 / 100 m |"
     if refined:
-        head += " refined mean | refined median | refined p90 | refined recall 25 m |"
+        head += " refined mean | refined median | refined p90 | refined recall 10 / 25 / 100 m |"
     lines = [f"### {title}", "", head, "|" + "---|" * (head.count("|") - 1)]
 
     def cells(s: dict) -> str:
         if not s.get("count"):
-            return "- | - | - | - |"
-        return (f"{s['mean_m']:.1f} | {s['median_m']:.1f} | {s['p90_m']:.1f} | "
-                f"{s['recall_25m']:.0%} / {s['recall_50m']:.0%} / {s['recall_100m']:.0%} |")
+            return " - | - | - | - |"
+        return (f" {s['mean_m']:.1f} | {s['median_m']:.1f} | {s['p90_m']:.1f} | "
+                f"{s['recall_10m']:.0%} / {s['recall_25m']:.0%} / {s['recall_100m']:.0%} |")
 
     for name, row in list(res["districts"].items()) + [("**all**", res["all"])]:
-        line = f"| {name} | " + cells(row["retrieval"])
-        if refined:
-            s = row["refined"]
-            line += (f" {s['mean_m']:.1f} | {s['median_m']:.1f} | {s['p90_m']:.1f} | {s['recall_25m']:.0%} |"
-                     if s.get("count") else " - | - | - | - |")
-        lines.append(line)
+        lines.append(f"| {name} |" + cells(row["retrieval"]) + (cells(row["refined"]) if refined else ""))
+    if refined and res["all"].get("by_confidence"):
+        lines += ["", f"Answers kept by confidence (right: within {RIGHT_M:.0f} m):", "",
+                  "| confidence at least | kept | precision | recall |", "|---|---|---|---|"]
+        for b in res["all"]["by_confidence"]:
+            p = "-" if b["precision"] is None else f"{b['precision']:.0%}"
+            lines.append(f"| {b['threshold']:.1f} | {b['kept']:.0%} | {p} | {b['recall']:.0%} |")
     return "\n".join(lines) + "\n"
 
 
+def plot_errors(res: dict, path: str | Path) -> None:
+    """A histogram PNG of the per-query errors (metres, log scale), retrieval and refined."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    q = res["queries"]
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    bins = np.logspace(-1, 4, 41)
+    ax.hist(np.clip([x["retrieval_error_m"] for x in q], 0.1, 1e4), bins=bins, alpha=0.6, label="retrieval")
+    if res.get("refine"):
+        ax.hist(np.clip([x["error_m"] for x in q], 0.1, 1e4), bins=bins, alpha=0.6, label="refined")
+    for m in (10, 25, 100):
+        ax.axvline(m, color="grey", lw=0.8, ls=":")
+    ax.set_xscale("log")
+    ax.set_xlabel("error (m, geodesic)")
+    ax.set_ylabel("queries")
+    p = res.get("protocol", {})
+    ax.set_title(f"{len(q)} queries, rotate {p.get('rotate', 'none')}, scale error {p.get('scale_error', 0):.0%}")
+    ax.legend()
+    fig.tight_layout()
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+
+
 def write_evaluation(r: dict, path: str | Path) -> Path:
-    """Write :func:`evaluate_retrieval`'s output: ``path`` (JSON figures), the same name with
-    ``.md`` (the table) and ``positions.geojson`` beside it, each atomically."""
+    """Write :func:`evaluate_retrieval`'s output: ``path`` (JSON figures and per-query records),
+    the same name with ``.md`` (the table) and ``.png`` (the error histogram), and
+    ``positions.geojson`` beside it, each atomically."""
     path = Path(path)
     res = r["results"]
     write_geojson(r["positions"], path.with_name("positions.geojson"), overwrite=True)
     atomic_write_text(path.with_suffix(".md"), markdown_table(res, f"{res['store']['tap']}, {res['store']['window_px']} px"))
+    plot_errors(res, path.with_suffix(".png"))
     atomic_write_text(path, json.dumps(res, indent=2) + "\n")
     return path

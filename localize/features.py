@@ -25,6 +25,7 @@ from geotiles.samplers import GridSampler
 
 from .backbones import Backbone
 from .errors import StoreError
+from .registry import TAP_STRIDE
 
 
 @dataclass(frozen=True)
@@ -77,15 +78,31 @@ def window_cells(m: DistrictMap, grid: Grid, stride_cells: int, max_masked: floa
 def dense_features(backbone: Backbone, m: DistrictMap, grid: Grid, tap: str, *,
                    block_cells: int = 40, halo_cells: int = 2,
                    progress: Callable[[int, int], None] | None = None) -> np.ndarray:
-    """The feature map (C, rows, cols) float16 of a whole district map.
+    """The feature map (C, rows, cols) float16 of a whole district map at ``tap`` (see
+    :func:`dense_feature_maps`)."""
+    return dense_feature_maps(backbone, m, grid, (tap,), block_cells=block_cells, halo_cells=halo_cells,
+                              progress=progress)[tap]
 
-    Cell (i, j) covers map pixels from ``(i, j) * grid.cell_map_px``. Computed in blocks of
-    ``block_cells`` with ``halo_cells`` of context on every side, so memory stays bounded.
+
+def dense_feature_maps(backbone: Backbone, m: DistrictMap, grid: Grid, taps: tuple[str, ...], *,
+                       block_cells: int = 40, halo_cells: int = 2,
+                       progress: Callable[[int, int], None] | None = None) -> dict[str, np.ndarray]:
+    """Feature maps of a whole district map at several taps, from one pass: {tap: (C, r, c) float16}.
+
+    ``grid.cell`` is the coarsest tap's stride; a tap of stride ``grid.cell / f`` gets a map
+    ``f`` times finer (cell (i, j) covers map pixels from ``(i, j) * grid.cell_map_px / f``).
+    Computed in blocks of ``block_cells`` (coarse cells) with ``halo_cells`` of context on every
+    side, so memory stays bounded.
     """
     rows, cols = grid.cells_of(m)
     if rows < 1 or cols < 1:
         raise StoreError(f"{m.path} is smaller than one feature cell ({grid.cell_map_px:.1f} px)")
-    out: np.ndarray | None = None
+    finer = {}
+    for t in taps:
+        if t not in TAP_STRIDE or grid.cell % TAP_STRIDE[t]:
+            raise StoreError(f"tap {t} does not divide the store's cell of {grid.cell} network px")
+        finer[t] = grid.cell // TAP_STRIDE[t]
+    out: dict[str, np.ndarray] = {}
     # equal blocks: a ragged last block would pay a whole halo for a sliver of map
     bh = -(-rows // -(-rows // block_cells))
     bw = -(-cols // -(-cols // block_cells))
@@ -93,13 +110,15 @@ def dense_features(backbone: Backbone, m: DistrictMap, grid: Grid, tap: str, *,
     for k, (r0, c0) in enumerate(blocks):
         r1, c1 = min(rows, r0 + bh), min(cols, c0 + bw)
         rgb = grid.read(m, r0 - halo_cells, c0 - halo_cells, r1 - r0 + 2 * halo_cells, c1 - c0 + 2 * halo_cells)
-        f = backbone.features(torch.from_numpy(rgb)[None], tap)[0].numpy()
-        if out is None:
-            out = np.zeros((f.shape[0], rows, cols), np.float16)
-        out[:, r0:r1, c0:c1] = f[:, halo_cells:halo_cells + r1 - r0, halo_cells:halo_cells + c1 - c0]
+        feats = backbone.multi_features(torch.from_numpy(rgb)[None], taps)
+        for t, f in feats.items():
+            f, n = f[0].numpy(), finer[t]
+            if t not in out:
+                out[t] = np.zeros((f.shape[0], rows * n, cols * n), np.float16)
+            h0 = halo_cells * n
+            out[t][:, r0 * n:r1 * n, c0 * n:c1 * n] = f[:, h0:h0 + (r1 - r0) * n, h0:h0 + (c1 - c0) * n]
         if progress:
             progress(k + 1, len(blocks))
-    assert out is not None
     return out
 
 

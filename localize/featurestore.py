@@ -7,10 +7,14 @@ HDF5 layout (one store per district map)::
     /x, /y         (N,)  float64  window centre, map CRS
     /lon, /lat     (N,)  float64  window centre, degrees (WGS84)
     /codec/...     the compact descriptor's learnt projections
+    /refine/cells  (D, R, C) float16  the map's encoded block3 cells, for refinement (VGG16 stores)
+    /refine/valid  (R, C) uint8   each cell's share of valid map pixels (255: all)
+    /refine/mean, /refine/proj        their whitened PCA (see :mod:`localize.refine`)
     /faiss         (B,)  uint8    a serialised FAISS index (optional)
     attrs: format, version, district, backbone (JSON: name, weights, preprocessing), tap,
            window_px, input_px, cell, stride_cells, stride_px, mode, descriptor, crs (WKT),
-           transform (GDAL order), width, height, ground_m_per_px, map, seconds
+           transform (GDAL order), width, height, ground_m_per_px, map, seconds, refine_tap,
+           refine_cell_px (map px per refinement cell)
 
 Window ``k`` covers map pixels from ``cells[k] * cell_map_px`` for ``window_px``;
 ``stride_px`` is the requested stride rounded to whole feature cells.
@@ -41,11 +45,14 @@ from geotiles.samplers import MIN_WINDOW_PX
 from .backbones import Backbone, check_compatible
 from .descriptors import CompactCodec, box_pool, flat, pool_grid
 from .errors import PreprocessingMismatch, StoreError, UnknownBackbone
-from .features import Grid, dense_features, patch_features, window_cells
+from .features import Grid, dense_feature_maps, patch_features, window_cells
+from .refine import REFINE_STRIDE, REFINE_TAP, ReferenceMap, RefineCodec
 from .registry import DESCRIPTORS, FAISS_KINDS, STORE_MODES, TAP_STRIDE
 
 FORMAT = "dus-feature-store"
-VERSION = 1
+VERSION = 2  # 2: the refinement cells
+#: Cells sampled to learn the refinement codec.
+REFINE_SAMPLE = 50_000
 #: Windows whose codes train the compact descriptor's projections.
 CODEC_SAMPLE = 2000
 
@@ -106,9 +113,10 @@ class StoreOptions:
 
 
 class WindowFeatures(Protocol):
-    """Where a store's window features come from."""
+    """Where a store's window features come from (and the map's block3 cells for refinement)."""
 
     batch: int  # windows per step
+    refine_fmap: np.ndarray | None
 
     def maps(self, idx: np.ndarray) -> np.ndarray:
         """Whole feature maps (N, C, n, n) of windows ``idx``."""
@@ -125,8 +133,12 @@ class DenseWindowFeatures:
     def __init__(self, backbone: Backbone, m: DistrictMap, grid: Grid, tap: str, cells: np.ndarray, pool: int,
                  progress: Progress | None = None) -> None:
         self.cells, self.n, self.pool = cells, grid.window_cells, pool
-        self.fmap = dense_features(backbone, m, grid, tap,
-                                   progress=(lambda d, t: progress("dense pass (blocks)", d, t)) if progress else None)
+        taps = (tap, REFINE_TAP) if REFINE_TAP in backbone.taps and tap != REFINE_TAP else (tap,)
+        maps = dense_feature_maps(backbone, m, grid, taps,
+                                  progress=(lambda d, t: progress("dense pass (blocks)", d, t)) if progress else None)
+        self.fmap = maps[tap]
+        #: the map's block3 cells, from the same pass (refinement), or None for backbones without them
+        self.refine_fmap = maps.get(REFINE_TAP)
         self._boxed: np.ndarray | None = None
 
     def maps(self, idx: np.ndarray) -> np.ndarray:
@@ -153,6 +165,8 @@ class PatchWindowFeatures:
     def __init__(self, backbone: Backbone, m: DistrictMap, grid: Grid, tap: str, cells: np.ndarray,
                  pool: int) -> None:
         self.backbone, self.m, self.grid, self.tap, self.cells, self.pool = backbone, m, grid, tap, cells, pool
+        self.refine_fmap = (dense_feature_maps(backbone, m, grid, (REFINE_TAP,))[REFINE_TAP]
+                            if REFINE_TAP in backbone.taps else None)
 
     def maps(self, idx: np.ndarray) -> np.ndarray:
         return patch_features(self.backbone, self.m, self.grid, self.tap, self.cells[idx])
@@ -195,7 +209,10 @@ def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, *,
                 "stride_px": stride_cells * g.cell_map_px, "mode": mode, "descriptor": descriptor,
                 "crs": m.crs.to_wkt(), "transform": list(m.transform.to_gdal()), "width": m.width,
                 "height": m.height, "ground_m_per_px": m.gsd_m, "map": str(m.path.resolve())}
-        content = StoreContent(source, cells, codec, fitted, o, meta, np.stack([cx, cy, lon, lat]))
+        refine = _encode_refinement(source.refine_fmap, g, m) if source.refine_fmap is not None else None
+        if refine is not None:
+            meta.update(refine_tap=REFINE_TAP, refine_cell_px=refine[2])
+        content = StoreContent(source, cells, codec, fitted, o, meta, np.stack([cx, cy, lon, lat]), refine)
         with atomic_output(out) as tmp:
             dims_out, itemsize = _write_store(tmp, content, t0, progress)
     return StoreSummary(out, len(cells), dims_out, dims_out * itemsize, time.perf_counter() - t0,
@@ -214,6 +231,24 @@ class StoreContent:
     options: StoreOptions
     meta: dict
     centres: np.ndarray
+    refine: tuple[RefineCodec, np.ndarray, float, np.ndarray] | None = None
+
+
+def _encode_refinement(fmap: np.ndarray, g: Grid, m: DistrictMap,
+                       band: int = 64) -> tuple[RefineCodec, np.ndarray, float, np.ndarray]:
+    """The refinement codec learnt on a seeded sample of the map's block3 cells, the map encoded
+    with it (float16, band by band), map px per cell, and each cell's share of valid pixels (uint8,
+    255 for all)."""
+    c, rows, cols = fmap.shape
+    cell_px = g.cell_map_px * REFINE_STRIDE / g.cell
+    valid = np.round(m.valid_share(cell_px, rows, cols) * 255).astype(np.uint8)
+    rng = np.random.default_rng(0)
+    pick = rng.choice(rows * cols, min(rows * cols, REFINE_SAMPLE), replace=False)
+    codec = RefineCodec.fit(fmap.reshape(c, -1)[:, np.sort(pick)].T)
+    out = np.zeros((codec.dims, rows, cols), np.float16)
+    for r in range(0, rows, band):
+        out[:, r:r + band] = codec.encode(fmap[:, r:r + band]).numpy()
+    return codec, out, cell_px, valid
 
 
 def _fit_codec(source: WindowFeatures, n: int, o: StoreOptions) -> tuple[CompactCodec, dict[int, np.ndarray]]:
@@ -251,6 +286,14 @@ def _write_store(path: Path, c: StoreContent, t0: float, progress: Progress | No
         if codec:
             grp = h5.create_group("codec")
             for k, v in codec.to_arrays().items():
+                grp[k] = v
+        if c.refine is not None:
+            grp = h5.create_group("refine")
+            cells = c.refine[1]
+            grp.create_dataset("cells", data=cells, chunks=(cells.shape[0], min(32, cells.shape[1]),
+                                                            min(32, cells.shape[2])))
+            grp["valid"] = c.refine[3]
+            for k, v in c.refine[0].to_arrays().items():
                 grp[k] = v
         if c.options.faiss_index:
             h5["faiss"] = faiss_index_bytes(dset[:].astype(np.float32), c.options.faiss_index, codec is not None)
@@ -303,6 +346,12 @@ class FeatureStore:
                 self.lon, self.lat = h5["lon"][:], h5["lat"][:]
                 self.codec = CompactCodec.from_arrays({k: v[()] for k, v in h5["codec"].items()}) if "codec" in h5 else None
                 raw = h5["faiss"][:] if "faiss" in h5 else None
+                self.refine_codec = (RefineCodec.from_arrays({k: h5["refine"][k][()] for k in ("mean", "proj")})
+                                     if "refine" in h5 else None)
+                #: the map's encoded block3 cells (refinement), None in stores without them
+                self.reference = (ReferenceMap(h5["refine"]["cells"][:], float(self.meta["refine_cell_px"]),
+                                               h5["refine"]["valid"][:].astype(np.float32) / 255)
+                                  if "refine" in h5 else None)
         except StoreError:
             raise
         except (OSError, KeyError, ValueError, TypeError) as exc:
@@ -329,6 +378,7 @@ class FeatureStore:
 
     def close(self) -> None:
         self.descriptors = np.zeros((0, 0), np.float32)
+        self.reference = None
         self._faiss = None
 
     def __len__(self) -> int:

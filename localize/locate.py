@@ -1,17 +1,24 @@
 """Localizing a downward image: district, then neighbourhood, then (optionally) metres.
 
 1. The district classifier (optional) picks the district, or the two best when unsure.
-2. The query is resampled from its ground sampling distance to the map's, cut to the
-   store's window, turned north-up (``heading``) or tried at four headings, and its
-   descriptor is searched in the district's feature store.
-3. ``refine``: each of the top-k candidates is registered against the reference map
-   (:mod:`localize.refine`); the best-supported one wins.
+2. The query is resampled from its ground sampling distance to the map's, turned north-up
+   and cut to the store's window at every *pose* to try (:func:`search_poses`: the given
+   heading, headings within a tolerance, or the whole circle; and scales within a GSD
+   tolerance); one forward pass per pose gives both the retrieval descriptor and the
+   refinement cells. The poses' best windows are pooled and thinned to distinct places
+   (non-maximum suppression), ``top_k`` of them kept as candidates.
+3. ``refine``: each candidate's query cells are searched over the store's reference
+   cells within a margin of two strides around it (:mod:`localize.refine`); a peak on the
+   edge of that search is "not found here". Candidates are ranked by their *support*, the
+   peak's margin over its rivals plus a little of the retrieval score; the best one's
+   heading and scale residuals are then estimated on finer poses around it, and its
+   *confidence* (from the margin, in [0, 1)) is reported.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
@@ -25,12 +32,51 @@ from .backbones import Backbone
 from .errors import QueryError, StoreError
 from .featurestore import FeatureStore
 from .queries import QueryImage
-from .refine import REFINE_STRIDE, REFINE_TAP, query_map, refine
+from .refine import FINE_TAP, REFINE_TAP, Match, fine_search
 
-#: The fine registration runs at this multiple of the store's network scale, on this central
-#: share of the query.
-FINE = 2
-FINE_CENTRE = 0.6
+#: Headings tried when none is given, and the widest step inside a heading tolerance (degrees).
+ROTATION_STEP_DEG = 15.0
+TOLERANCE_STEP_DEG = 7.5
+#: Scales tried inside a GSD tolerance, this far apart.
+SCALE_STEP = 0.05
+#: Weight of the retrieval cosine in a candidate's support (beside its peak margin).
+SCORE_WEIGHT = 0.1
+#: Margin at which confidence reaches 1 - 1/e.
+MARGIN_SCALE = 0.02
+#: Forward passes at once (bounds memory when many poses are tried).
+BATCH = 8
+
+
+@dataclass(frozen=True)
+class Pose:
+    """How a query view is made: the heading its top points to (degrees clockwise from north)
+    and the factor its ground sampling distance is multiplied by."""
+
+    heading_deg: float
+    scale: float = 1.0
+
+
+def search_poses(heading_deg: float | None, heading_tolerance_deg: float = 0.0,
+                 scale_tolerance: float = 0.0) -> list[Pose]:
+    """The poses to try: headings (the given one, every :data:`TOLERANCE_STEP_DEG` or finer within
+    the tolerance, or every :data:`ROTATION_STEP_DEG` of the circle when unknown) times scales
+    (1, and every :data:`SCALE_STEP` within the GSD tolerance)."""
+    if heading_deg is not None and not math.isfinite(heading_deg):
+        raise QueryError(f"heading must be a finite number of degrees, got {heading_deg}")
+    if not 0 <= heading_tolerance_deg <= 180:
+        raise QueryError(f"heading tolerance must lie in [0, 180] degrees, got {heading_tolerance_deg}")
+    if not 0 <= scale_tolerance < 0.5:
+        raise QueryError(f"scale tolerance must lie in [0, 0.5), got {scale_tolerance}")
+    if heading_deg is None:
+        headings = list(np.arange(0.0, 360.0, ROTATION_STEP_DEG))
+    elif heading_tolerance_deg > 0:
+        n = max(1, math.ceil(heading_tolerance_deg / TOLERANCE_STEP_DEG))
+        headings = [heading_deg + heading_tolerance_deg * k / n for k in range(-n, n + 1)]
+    else:
+        headings = [heading_deg]
+    n = math.ceil(scale_tolerance / SCALE_STEP - 1e-9)
+    scales = [1.0 + scale_tolerance * k / n for k in range(-n, n + 1)] if n else [1.0]
+    return [Pose(float(h) % 360.0, float(s)) for h in headings for s in scales]
 
 
 @dataclass
@@ -44,50 +90,79 @@ class Candidate:
     lat: float
     col: float  # window upper-left, map pixels
     row: float
-    heading_deg: float
-    score: float
+    heading_deg: float  # where the image's top points (estimated when a tolerance was searched)
+    score: float  # retrieval cosine
     rank: int
     refined: bool
-    refine_score: float | None = None
+    scale: float = 1.0  # estimated GSD factor: the image's ground metres per pixel are gsd_m * scale
+    support: float | None = None
+    confidence: float | None = None
+    peak: float | None = None
     district_probability: float | None = None
     retrieved_lon: float | None = None  # the retrieval's own answer, before refinement
     retrieved_lat: float | None = None
+    _view: int = field(default=0, repr=False)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        d.pop("_view")
+        return d
+
+
+def covers(image: np.ndarray, gsd_m: float, store: FeatureStore, heading_deg: float | None) -> bool:
+    """Whether the image holds the store's north-up window about its centre when turned from
+    ``heading_deg`` (3% short is tolerated)."""
+    a = math.radians(heading_deg or 0.0)
+    need_m = store.grid.window_px * float(store.meta["ground_m_per_px"])
+    return min(image.shape[:2]) * gsd_m / (abs(math.cos(a)) + abs(math.sin(a))) >= 0.97 * need_m
 
 
 def to_network(image: np.ndarray, gsd_m: float, store: FeatureStore, heading_deg: float | None,
                size: int | None = None) -> np.ndarray:
-    """The query (H, W, 3) uint8 as the store's network input: resampled to the map's ground
-    resolution, north-up if the heading is known, centre window of ``window_px`` map px,
-    resized to ``size`` px (default: the store's input size)."""
+    """The query (H, W, 3) uint8 as the store's network input (size, size, 3): the north-up window
+    of the store's ground size about the image's centre, at the store's network scale.
+
+    The image is area-averaged to the network scale first (as the store read its map), then
+    turned so north is up (its top points to ``heading_deg``, clockwise from north) and cut
+    about its exact centre (bilinear, sub-pixel); a north-up image whose centred window falls
+    on whole pixels is cut and resized directly, with no interpolation beyond the area average.
+    """
     if image.ndim != 3 or image.shape[2] != 3:
         raise QueryError(f"query images must be RGB (H, W, 3), got shape {image.shape}")
-    if not gsd_m > 0:
-        raise QueryError(f"ground sampling distance must be > 0 m, got {gsd_m}")
+    if not gsd_m > 0 or not math.isfinite(gsd_m):
+        raise QueryError(f"ground sampling distance must be a positive number of metres, got {gsd_m}")
     g = store.grid
-    map_gsd_m = float(store.meta["ground_m_per_px"])
+    size = size or g.input_px
+    need_m = g.window_px * float(store.meta["ground_m_per_px"])
     h, w = image.shape[:2]
-    if heading_deg:
-        # the image's up points to heading_deg: turn it clockwise by that angle to put north up
-        m = cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), -heading_deg, 1.0)  # cv2: + is anticlockwise
-        image = cv2.warpAffine(image, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-        # only the inscribed square is real imagery at any angle
-        a = math.radians(heading_deg % 90)
-        keep = int(min(h, w) / (math.cos(a) + math.sin(a)))
-        image = image[(h - keep) // 2:(h - keep) // 2 + keep, (w - keep) // 2:(w - keep) // 2 + keep]
-        h, w = image.shape[:2]
-    side_m = min(h, w) * gsd_m
-    need_m = g.window_px * map_gsd_m
-    if side_m < 0.97 * need_m:
+    a = math.radians(heading_deg or 0.0)
+    if not covers(image, gsd_m, store, heading_deg):
+        side_m = min(h, w) * gsd_m / (abs(math.cos(a)) + abs(math.sin(a)))
         raise QueryError(f"the query covers {side_m:.0f} m, the store's windows {need_m:.0f} m: "
                          "use a store built with a smaller --window, or a wider image")
-    crop = int(round(need_m / gsd_m))
-    r0, c0 = (h - min(crop, h)) // 2, (w - min(crop, w)) // 2
-    image = image[r0:r0 + crop, c0:c0 + crop]
-    size = size or g.input_px
-    return cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
+    crop = need_m / gsd_m  # query px the window spans
+    if not heading_deg:
+        c = int(round(crop))
+        if c <= min(h, w) and (h - c) % 2 == 0 and (w - c) % 2 == 0:
+            r0, c0 = (h - c) // 2, (w - c) // 2
+            return cv2.resize(image[r0:r0 + c, c0:c0 + c], (size, size), interpolation=cv2.INTER_AREA)
+    f = size / crop  # network px per query px
+    if f < 1:
+        nw, nh = max(1, round(w * f)), max(1, round(h * f))
+        image = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
+        kx, ky = w / nw / crop * size, h / nh / crop * size  # small px per network px, per axis (about 1)
+        kx, ky = 1 / kx, 1 / ky
+        h, w = nh, nw
+    else:
+        kx = ky = 1 / f
+    # network px (cv2 centres) -> image px: the image shows north-up ground turned anticlockwise by
+    # the heading, so a north-up offset turns by the heading into the image
+    cos, sin = math.cos(a), math.sin(a)
+    m = np.array([[kx * cos, kx * sin, 0.0], [-ky * sin, ky * cos, 0.0]])
+    cout = (size - 1) / 2
+    m[:, 2] = [(w - 1) / 2 - (m[0, 0] + m[0, 1]) * cout, (h - 1) / 2 - (m[1, 0] + m[1, 1]) * cout]
+    return cv2.warpAffine(image, m, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REFLECT)
 
 
 class Locator:
@@ -102,25 +177,45 @@ class Locator:
     classifier:
         A :class:`~localize.classifier.DistrictClassifier` choosing the district; without it,
         every store is searched.
+    top_k:
+        Distinct candidates kept per district (and refined, with ``refine``).
+    refine:
+        Register candidates against the store's reference cells (VGG16 stores of version 2).
+    search_px, nms_px:
+        Map px searched around each candidate, and the distance below which two candidates
+        are the same place [defaults: two and three store strides].
     """
 
-    def __init__(self, stores: list[FeatureStore], backbone: Backbone, classifier=None, *, top_k: int = 5,
-                 refine: bool = False, unsure: float = 0.6, margin_px: float | None = None) -> None:
+    def __init__(self, stores: list[FeatureStore], backbone: Backbone, classifier=None, *, top_k: int = 10,
+                 refine: bool = False, unsure: float = 0.6, search_px: float | None = None,
+                 nms_px: float | None = None) -> None:
         if not stores:
             raise StoreError("no feature store given")
         if refine and REFINE_TAP not in backbone.taps:
             raise QueryError(f"refinement correlates VGG16 {REFINE_TAP} maps: use --backbone vgg16 stores")
         for s in stores:
             s.check_backbone(backbone)
+            if refine and s.reference is None:
+                raise StoreError(f"{s.path.name} holds no refinement cells (made by an earlier version): "
+                                 f"rebuild it with dus index")
         self.stores = {s.district: s for s in stores}
         self.backbone, self.classifier = backbone, classifier
-        self.top_k, self.refine, self.unsure, self.margin_px = top_k, refine, unsure, margin_px
-        self._maps: dict[str, DistrictMap] = {}
+        self.top_k, self.refine, self.unsure = top_k, refine, unsure
+        self.search_px, self.nms_px = search_px, nms_px
         self._cls_backbone = classifier.backbone() if classifier is not None else None
+        self._maps: dict[str, DistrictMap | None] = {}
+
+    def reference_map(self, store: FeatureStore) -> DistrictMap | None:
+        """The store's district map, opened once, for the fine stage; None if it is gone."""
+        if store.district not in self._maps:
+            path = Path(store.meta["map"])
+            self._maps[store.district] = DistrictMap(path) if path.is_file() else None
+        return self._maps[store.district]
 
     def close(self) -> None:
-        for ds in self._maps.values():
-            ds.close()
+        for m in self._maps.values():
+            if m is not None:
+                m.close()
         self._maps = {}
 
     def __enter__(self) -> Locator:
@@ -140,88 +235,25 @@ class Locator:
         keep = order[:1] if p[order[0]] >= self.unsure else order[:2]
         return [(self.classifier.classes[k], float(p[k])) for k in keep]
 
-    def _map(self, store: FeatureStore) -> DistrictMap:
-        if store.district not in self._maps:
-            path = Path(store.meta["map"])
-            if not path.is_file():
-                raise StoreError(f"refinement needs the store's reference map {path}, which is gone")
-            self._maps[store.district] = DistrictMap(path)
-        return self._maps[store.district]
+    def locate(self, image: np.ndarray, gsd_m: float, heading_deg: float | None = None, *,
+               heading_tolerance_deg: float = 0.0, scale_tolerance: float = 0.0) -> list[Candidate]:
+        """Candidates for one query image (H, W, 3) uint8, best first.
 
-    def locate(self, image: np.ndarray, gsd_m: float, heading_deg: float | None = None) -> list[Candidate]:
-        """Candidates for one query image (H, W, 3) uint8, best first."""
+        ``heading_deg`` is where the image's top points (None: unknown, the whole circle is
+        searched), known within ``heading_tolerance_deg``; ``gsd_m`` is known within the
+        fraction ``scale_tolerance``.
+        """
+        poses = search_poses(heading_deg, heading_tolerance_deg, scale_tolerance)
         found: list[Candidate] = []
-        tap = None
         for district, prob in self.districts_for(image):
-            store = self.stores[district]
-            tap = store.meta["tap"]
-            x = to_network(image, gsd_m, store, heading_deg)
-            turns = [0] if heading_deg is not None else [0, 1, 2, 3]
-            views = np.stack([np.rot90(x, -k) for k in turns])  # k quarter turns clockwise
-            maps = self.backbone.features(_tensor(views), tap).numpy()
-            idx, score = store.search(store.encode(maps), self.top_k)
-            ul = {}
-            for t, k in enumerate(turns):
-                for i, s in zip(idx[t], score[t]):
-                    if i not in ul or s > ul[i][0]:
-                        ul[int(i)] = (float(s), (heading_deg or 0.0) + 90.0 * k, views[t])
-            best = sorted(ul.items(), key=lambda kv: -kv[1][0])[: self.top_k]
-            cands = []
-            for i, (s, hd, view) in best:
-                (col, row), = store.upper_left_px(i)
-                cands.append(Candidate(district, float(store.x[i]), float(store.y[i]), float(store.lon[i]),
-                                       float(store.lat[i]), float(col), float(row), hd % 360, s, 0, False,
-                                       district_probability=prob, retrieved_lon=float(store.lon[i]),
-                                       retrieved_lat=float(store.lat[i])))
-            if self.refine:
-                self._refine(store, cands, image, gsd_m, heading_deg)
-            found += cands
-        key = (lambda c: -c.refine_score) if self.refine else (lambda c: -c.score)
-        found.sort(key=key)
+            found += _DistrictSearch(self, self.stores[district], image, gsd_m, poses, prob).run()
+        if self.refine:
+            found.sort(key=lambda c: (c.refined, c.support if c.support is not None else -np.inf), reverse=True)
+        else:
+            found.sort(key=lambda c: -c.score)
         for r, c in enumerate(found):
             c.rank = r + 1
         return found
-
-    def _refine(self, store: FeatureStore, cands: list[Candidate], image: np.ndarray, gsd_m: float,
-                heading_deg: float | None) -> None:
-        """Coarse registration of every candidate at the store's scale (its support ranks them),
-        then a fine one of the best at ``FINE`` times that scale, two coarse cells around it,
-        with the central ``FINE_CENTRE`` of the query (a quarter of the cost of all of it)."""
-        g = store.grid
-        margin = self.margin_px if self.margin_px is not None else max(1.5 * float(store.meta["stride_px"]),
-                                                                       0.1 * g.window_px)
-        ref = self._map(store)
-        qmaps: dict[tuple[float, bool], torch.Tensor] = {}
-        size = FINE * g.input_px
-        inner = int(FINE_CENTRE * size) // REFINE_STRIDE * REFINE_STRIDE
-        off = (size - inner) // 2  # network px of the fine query's crop inside the window
-
-        def qmap(hd: float, fine: bool) -> torch.Tensor:
-            if (hd, fine) not in qmaps:
-                x = to_network(image, gsd_m, store, heading_deg, size=size if fine else None)
-                x = np.rot90(x, -int(round(((hd - (heading_deg or 0.0)) % 360) / 90)))
-                if fine:
-                    x = x[off:off + inner, off:off + inner]
-                qmaps[(hd, fine)] = query_map(self.backbone, np.ascontiguousarray(x))
-            return qmaps[(hd, fine)]
-
-        for c in cands:
-            r = refine(self.backbone, ref, qmap(c.heading_deg, False), c.col, c.row, g.scale, margin)
-            self._move(store, c, r.col, r.row)
-            c.refine_score, c.refined = r.score, True
-        best = max(cands, key=lambda c: c.refine_score)
-        d = off / (FINE * g.scale)  # the same offset in map px
-        r = refine(self.backbone, ref, qmap(best.heading_deg, True), best.col + d, best.row + d, FINE * g.scale,
-                   2 * REFINE_STRIDE / g.scale)
-        self._move(store, best, r.col - d, r.row - d)
-
-    @staticmethod
-    def _move(store: FeatureStore, c: Candidate, col: float, row: float) -> None:
-        g = store.grid
-        c.col, c.row = col, row
-        x, y = store.georef.window_centre(col, row, g.window_px)
-        lon, lat = store.georef.lonlat(col + g.window_px / 2, row + g.window_px / 2)
-        c.x, c.y, c.lon, c.lat = float(x), float(y), float(lon), float(lat)
 
     def footprint(self, c: Candidate) -> dict:
         """The candidate's ground polygon (lon/lat)."""
@@ -242,12 +274,163 @@ class Locator:
         props = {**c.to_dict(), "gsd_m": query.gsd_m, **extra}
         if query.georeferenced:
             tlon, tlat = query.centre_lonlat()
-            props.update(true_lon=tlon, true_lat=tlat, error_m=float(geodesic_m(tlon, tlat, c.lon, c.lat)),
-                         upper_left_error_m=self.upper_left_error_m(c, query))
+            props.update(true_lon=tlon, true_lat=tlat, error_m=float(geodesic_m(tlon, tlat, c.lon, c.lat)))
+            t = query.georef.transform
+            if abs(t.b) < 1e-9 * abs(t.a) and abs(t.d) < 1e-9 * abs(t.e):  # a north-up image: the paper's error
+                props["upper_left_error_m"] = self.upper_left_error_m(c, query)
         return point_feature(c.lon, c.lat, props)
 
 
-def _tensor(views: np.ndarray):
-    import torch
-
+def _tensor(views: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(views.transpose(0, 3, 1, 2)))
+
+
+def confidence(margin: float) -> float:
+    """Confidence in [0, 1) of a refined position from its peak margin."""
+    return float(1.0 - math.exp(-max(margin, 0.0) / MARGIN_SCALE))
+
+
+class _DistrictSearch:
+    """One query against one district's store: poses, retrieval, refinement, residuals."""
+
+    def __init__(self, loc: Locator, store: FeatureStore, image: np.ndarray, gsd_m: float, poses: list[Pose],
+                 probability: float | None) -> None:
+        self.loc, self.store, self.image, self.gsd_m = loc, store, image, gsd_m
+        # poses the image is too small for (a window-sized image turned off the quarter turns) are
+        # skipped; if none is left, the first one says why
+        fitting = [p for p in poses if covers(image, gsd_m * p.scale, store, p.heading_deg)]
+        if not fitting:
+            to_network(image, gsd_m * poses[0].scale, store, poses[0].heading_deg)
+        self.poses, self.probability = fitting, probability
+        stride = float(store.meta["stride_px"])
+        self.search_px = loc.search_px if loc.search_px is not None else 2 * stride
+        self.nms_px = loc.nms_px if loc.nms_px is not None else 3 * stride
+        self.taps = (store.meta["tap"], REFINE_TAP, FINE_TAP) if loc.refine else (store.meta["tap"],)
+        headings = sorted({p.heading_deg for p in poses})
+        scales = sorted({p.scale for p in poses})
+        self._heading_step = (min((b - a) % 360 for a, b in zip(headings, headings[1:] + headings[:1]))
+                              if len(headings) > 1 else 0.0)
+        self._scale_step = scales[1] - scales[0] if len(scales) > 1 else 0.0
+
+    def _views(self, poses: list[Pose]) -> np.ndarray:
+        return np.stack([to_network(self.image, self.gsd_m * p.scale, self.store, p.heading_deg) for p in poses])
+
+    def _features(self, views: np.ndarray, taps: tuple[str, ...]) -> dict[str, torch.Tensor]:
+        parts = [self.loc.backbone.multi_features(_tensor(views[i:i + BATCH]), taps)
+                 for i in range(0, len(views), BATCH)]
+        return {t: torch.cat([p[t] for p in parts]) for t in taps}
+
+    def run(self) -> list[Candidate]:
+        st = self.store
+        feats = self._features(self._views(self.poses), self.taps)
+        idx, score = st.search(st.encode(feats[st.meta["tap"]].numpy()), max(4 * self.loc.top_k, 20))
+        cands = self._distinct(idx, score)
+        if self.loc.refine:
+            codec = st.refine_codec
+            qcells = [codec.encode(f) for f in feats[REFINE_TAP]]
+            for c in cands:
+                self._refine(c, qcells)
+            found = [c for c in cands if c.refined]
+            if found:
+                best = max(found, key=lambda c: c.support)
+                self._residuals(best, qcells[best._view])
+                self._fine(best, feats[FINE_TAP])
+        return cands
+
+    def _fine(self, best: Candidate, fine_maps: torch.Tensor) -> None:
+        """Metres: the best candidate's position from block2 maps, within two refinement cells, read
+        from the store's reference map (skipped when the map is gone or the pose was re-estimated)."""
+        ref = self.loc.reference_map(self.store)
+        if ref is None:
+            return
+        pose = Pose(best.heading_deg, best.scale)
+        if pose == self.poses[best._view]:
+            q = fine_maps[best._view]
+        else:
+            q = self._features(self._views([pose]), (FINE_TAP,))[FINE_TAP][0]
+        q = q / q.norm(dim=0, keepdim=True).clamp_min(1e-6)
+        m = fine_search(self.loc.backbone, ref, q, best.col, best.row, self.store.grid.scale,
+                        2 * self.store.reference.cell_px)
+        if m is not None and not m.border:
+            support, conf, peak = best.support, best.confidence, best.peak
+            self._move(best, m)
+            best.support, best.confidence, best.peak = support, conf, peak
+
+    def _distinct(self, idx: np.ndarray, score: np.ndarray) -> list[Candidate]:
+        """The best windows over every pose, thinned so no two are within ``nms_px``."""
+        st = self.store
+        pool = sorted(((float(s), int(i), v) for v in range(len(idx)) for i, s in zip(idx[v], score[v])),
+                      reverse=True)
+        kept: list[Candidate] = []
+        for s, i, v in pool:
+            (col, row), = st.upper_left_px(i)
+            if any(math.hypot(col - c.col, row - c.row) < self.nms_px for c in kept):
+                continue
+            kept.append(Candidate(st.district, float(st.x[i]), float(st.y[i]), float(st.lon[i]), float(st.lat[i]),
+                                  float(col), float(row), self.poses[v].heading_deg, s, 0, False,
+                                  scale=self.poses[v].scale, district_probability=self.probability,
+                                  retrieved_lon=float(st.lon[i]), retrieved_lat=float(st.lat[i]), _view=v))
+            if len(kept) == self.loc.top_k:
+                break
+        return kept
+
+    def _near_poses(self, v: int) -> list[int]:
+        """The poses next to pose ``v`` on the grid of poses (one heading and one scale step either
+        side), itself included."""
+        p, hs, ss = self.poses[v], self._heading_step, self._scale_step
+        return [k for k, q in enumerate(self.poses)
+                if abs((q.heading_deg - p.heading_deg + 180) % 360 - 180) <= 1.01 * hs
+                and abs(q.scale - p.scale) <= 1.01 * ss]
+
+    def _refine(self, c: Candidate, qcells: list[torch.Tensor]) -> None:
+        """Search the candidate's neighbourhood with the query at its pose and the poses next to it;
+        move it to the highest peak that is not on the edge of its search, and take that pose's
+        heading and scale."""
+        best, view = None, 0
+        for v in self._near_poses(c._view):
+            m = self.store.reference.search(qcells[v], c.col, c.row, self.search_px)
+            if m is not None and not m.border and (best is None or m.peak > best.peak):
+                best, view = m, v
+        if best is not None:
+            c._view, c.heading_deg, c.scale = view, self.poses[view].heading_deg, self.poses[view].scale
+            self._move(c, best)
+
+    def _move(self, c: Candidate, m: Match) -> None:
+        st, g = self.store, self.store.grid
+        c.col, c.row, c.peak, c.refined = m.col, m.row, m.peak, True
+        c.support = m.margin + SCORE_WEIGHT * c.score
+        c.confidence = confidence(m.margin)
+        x, y = st.georef.window_centre(m.col, m.row, g.window_px)
+        lon, lat = st.georef.lonlat(m.col + g.window_px / 2, m.row + g.window_px / 2)
+        c.x, c.y, c.lon, c.lat = float(x), float(y), float(lon), float(lat)
+
+    def _residuals(self, best: Candidate, qcells: torch.Tensor) -> None:
+        """Estimate the heading and scale left over by the pose grid: poses half a step either side
+        of the best one, searched close around its position; a parabola through the three peaks."""
+        steps = []
+        if self._heading_step:
+            steps.append(("heading_deg", self._heading_step / 2))
+        if self._scale_step:
+            steps.append(("scale", self._scale_step / 2))
+        near = 2 * self.store.reference.cell_px
+        for attr, delta in steps:
+            base = getattr(best, attr)
+            trial = [Pose(best.heading_deg + (d if attr == "heading_deg" else 0.0),
+                          best.scale + (d if attr == "scale" else 0.0)) for d in (-delta, delta)]
+            feats = self._features(self._views(trial), (REFINE_TAP,))[REFINE_TAP]
+            peaks = [best.peak]
+            moves = []
+            for f in feats:
+                m = self.store.reference.search(self.store.refine_codec.encode(f), best.col, best.row, near)
+                peaks.append(m.peak if m is not None else -np.inf)
+                moves.append(m)
+            lo, mid, hi = peaks[1], peaks[0], peaks[2]
+            if np.isfinite(lo) and np.isfinite(hi):
+                den = lo - 2 * mid + hi
+                off = float(np.clip(0.5 * (lo - hi) / den, -1.0, 1.0)) if den < 0 else (1.0 if hi > lo else -1.0)
+                setattr(best, attr, (base + off * delta) % 360.0 if attr == "heading_deg" else base + off * delta)
+                k = int(np.argmax(peaks))
+                if k:  # a half-step pose fits better: its position too
+                    support, conf = best.support, best.confidence
+                    self._move(best, moves[k - 1])
+                    best.support, best.confidence = max(support, best.support), max(conf, best.confidence)

@@ -1,11 +1,16 @@
-"""Metre-level refinement: correlate the query's block3 feature map against the reference map.
+"""Metre-level refinement: the query's block3 features correlated over the reference's, around a candidate.
 
-Around a retrieval candidate, the reference map (window plus a margin) and the
-north-up query go through VGG16 to block3_conv3 (stride 4 at network scale); each
-cell's channel vector is L2-normalised and the query map is slid over the
-reference map (mean cosine per offset, one convolution). The peak, refined to a
-sub-cell offset by fitting a parabola through it and its neighbours on each axis,
-gives the query's position; its height is the candidate's support.
+At index time the store keeps the district map's VGG16 block3_conv3 features at its own
+network scale (one cell every 4 network px: 1.8 map px for 500 px windows), each cell
+projected by a whitened PCA learnt on the map (:class:`RefineCodec`, 64 values) and stored
+as float16 (:class:`ReferenceMap`). At query time the north-up query's block3 map, encoded
+the same way, is slid over the reference cells within a search margin around a retrieval
+candidate (mean cosine per offset, one convolution). The highest peak, refined to a
+sub-cell offset by a parabola through it and its neighbours on each axis, gives the
+position. A peak on the edge of the search means the place lies beyond it: that
+candidate is "not found here". The candidate's *margin* (its peak minus the best peak
+more than :data:`PEAK_EXCLUSION` cells away) measures how distinctive the match is:
+look-alike fields give flat surfaces with several near-equal peaks.
 """
 
 from __future__ import annotations
@@ -14,28 +19,85 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from rasterio.windows import Window
-from torch.nn import functional as F
 
-from geotiles.maps import DistrictMap
-
-from .backbones import Backbone
+from .descriptors import whitened_pca
 
 REFINE_TAP = "block3_conv3"
-REFINE_STRIDE = 4
+REFINE_STRIDE = 4  # network px per block3 cell
+#: The fine stage correlates these finer maps, read from the reference map around the best candidate.
+FINE_TAP = "block2_conv2"
+FINE_STRIDE = 2
+REFINE_DIMS = 64
+#: Cells around a peak that belong to it (the rest of the surface holds its rivals).
+PEAK_EXCLUSION = 3
 
 
 @dataclass
-class Refinement:
-    """A refined position: window upper-left in map pixels (col, row) and its support."""
+class RefineCodec:
+    """Block3 cell features to ``dims`` whitened PCA values, L2-normalised per cell."""
+
+    mean: np.ndarray  # (C,)
+    proj: np.ndarray  # (C, dims)
+
+    @classmethod
+    def fit(cls, cells: np.ndarray, dims: int = REFINE_DIMS, shrink: float = 0.2) -> RefineCodec:
+        """Learn the projection from sample cells (N, C)."""
+        mean, proj = whitened_pca(cells.astype(np.float32), min(dims, cells.shape[1]), shrink)
+        return cls(mean, proj)
+
+    @property
+    def dims(self) -> int:
+        return int(self.proj.shape[1])
+
+    def encode(self, fmap: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """Encoded cells (dims, h, w) float32, unit length, of a block3 map (C, h, w)."""
+        f = torch.as_tensor(np.asarray(fmap, np.float32) if not isinstance(fmap, torch.Tensor) else fmap).float()
+        c, h, w = f.shape
+        z = torch.from_numpy(self.proj).T @ (f.reshape(c, -1) - torch.from_numpy(self.mean)[:, None])
+        z = z / z.norm(dim=0, keepdim=True).clamp_min(1e-6)
+        return z.reshape(-1, h, w)
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        return {"mean": self.mean, "proj": self.proj}
+
+    @classmethod
+    def from_arrays(cls, a: dict[str, np.ndarray]) -> RefineCodec:
+        return cls(np.asarray(a["mean"], np.float32), np.asarray(a["proj"], np.float32))
+
+
+@dataclass
+class Match:
+    """Where a query fits around one candidate: window upper-left (col, row) in map px, the
+    peak's mean cosine, its margin over the best rival peak, and whether it lies on the edge
+    of the search (then the place is not here)."""
 
     col: float
     row: float
-    score: float
+    peak: float
+    margin: float
+    border: bool
 
 
-def _normalised(f: torch.Tensor) -> torch.Tensor:
-    return f / f.norm(dim=0, keepdim=True).clamp_min(1e-6)
+def correlate(region: torch.Tensor, query: torch.Tensor) -> np.ndarray:
+    """Sum over channels of the cross-correlation of ``query`` (C, h, w) at every offset where it
+    lies inside ``region`` (C, H, W): (H - h + 1, W - w + 1), by FFT (a large kernel over a small
+    search is many times faster so than as a convolution)."""
+    (_, hh, ww), (_, h, w) = region.shape, query.shape
+    size = (_fft_size(hh), _fft_size(ww))
+    prod = (torch.fft.rfft2(region, s=size) * torch.fft.rfft2(torch.flip(query, (1, 2)), s=size)).sum(0)
+    return torch.fft.irfft2(prod, s=size)[h - 1:hh, w - 1:ww].numpy()
+
+
+def _fft_size(n: int) -> int:
+    """The smallest size >= n whose only prime factors are 2, 3 and 5 (fast FFTs)."""
+    while True:
+        m = n
+        for p in (2, 3, 5):
+            while m % p == 0:
+                m //= p
+        if m == 1:
+            return n
+        n += 1
 
 
 def _parabola(a: float, b: float, c: float) -> float:
@@ -44,36 +106,80 @@ def _parabola(a: float, b: float, c: float) -> float:
     return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5)) if den < 0 else 0.0
 
 
-def query_map(backbone: Backbone, query: np.ndarray) -> torch.Tensor:
-    """The normalised block3 map (C, h, w) of a north-up query already at network scale (H, W, 3)."""
-    x = torch.from_numpy(np.ascontiguousarray(query.transpose(2, 0, 1)))[None]
-    return _normalised(backbone.features(x, REFINE_TAP)[0])
+#: An offset whose window has a smaller share of valid map pixels cannot be the answer.
+MIN_VALID = 0.95
+
+
+class ReferenceMap:
+    """A district map's encoded block3 cells (dims, rows, cols) float16 and the share of valid
+    map pixels in each (rows, cols); cell (i, j) covers map pixels from ``(i, j) * cell_px``."""
+
+    def __init__(self, cells: np.ndarray, cell_px: float, valid: np.ndarray | None = None) -> None:
+        self.cells = cells
+        self.cell_px = float(cell_px)
+        self.valid = valid if valid is not None else np.ones(cells.shape[1:], np.float32)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return int(self.cells.shape[1]), int(self.cells.shape[2])
+
+    @torch.no_grad()
+    def search(self, query: torch.Tensor, col: float, row: float, margin_px: float) -> Match | None:
+        """Find the encoded query map (dims, h, w) within ``margin_px`` map px of the window at
+        upper-left (``col``, ``row``) map px; None if no offset fits inside the map."""
+        h, w = query.shape[1:]
+        m = max(1, int(np.ceil(margin_px / self.cell_px)))
+        r0, c0 = int(round(row / self.cell_px)) - m, int(round(col / self.cell_px)) - m
+        a0, b0 = max(r0, 0), max(c0, 0)
+        a1, b1 = min(r0 + 2 * m + h, self.shape[0]), min(c0 + 2 * m + w, self.shape[1])
+        if a1 - a0 < h or b1 - b0 < w:
+            return None
+        region = torch.from_numpy(self.cells[:, a0:a1, b0:b1].astype(np.float32))
+        s = correlate(region, query) / (h * w)
+        ok = self.valid[a0:a1, b0:b1].astype(np.float64)
+        sat = np.pad(ok, ((1, 0), (1, 0))).cumsum(0).cumsum(1)
+        share = (sat[h:, w:] - sat[:-h, w:] - sat[h:, :-w] + sat[:-h, :-w]) / (h * w)
+        s = np.where(share >= MIN_VALID, s, -np.inf)
+        if not np.isfinite(s).any():
+            return None
+        i, j = np.unravel_index(int(s.argmax()), s.shape)
+        # the search's own edge (not the map's): the best offset may lie beyond it
+        border = (a0 + i == r0 and a0 > 0) or (a0 + i == r0 + 2 * m and a1 < self.shape[0]) \
+            or (b0 + j == c0 and b0 > 0) or (b0 + j == c0 + 2 * m and b1 < self.shape[1])
+        di = _parabola(s[i - 1, j], s[i, j], s[i + 1, j]) if 0 < i < s.shape[0] - 1 else 0.0
+        dj = _parabola(s[i, j - 1], s[i, j], s[i, j + 1]) if 0 < j < s.shape[1] - 1 else 0.0
+        rivals = s.copy()
+        k = PEAK_EXCLUSION
+        rivals[max(0, i - k):i + k + 1, max(0, j - k):j + k + 1] = -np.inf
+        margin = float(s[i, j] - rivals.max()) if np.isfinite(rivals.max()) else 0.0
+        s = np.where(np.isfinite(s), s, s[i, j] - 1.0)  # masked neighbours bend no parabola upwards
+        return Match(col=(b0 + j + dj) * self.cell_px, row=(a0 + i + di) * self.cell_px, peak=float(s[i, j]),
+                     margin=margin, border=bool(border))
 
 
 @torch.no_grad()
-def refine(backbone: Backbone, ref: DistrictMap, qmap: torch.Tensor, col: float, row: float,
-           scale: float, margin_px: float) -> Refinement:
-    """Register the query map ``qmap`` around the window at upper-left (``col``, ``row``) map px.
+def fine_search(backbone, ref, query: torch.Tensor, col: float, row: float, scale: float,
+                margin_px: float) -> Match | None:
+    """The fine stage: the query's block2 map (C, h, w), L2-normalised per cell, slid over the
+    reference map's own block2 features within ``margin_px`` of the window at upper-left (col,
+    row) map px; ``ref`` is the :class:`geotiles.maps.DistrictMap`, read at ``scale`` network px
+    per map px. None when the search reaches past the map."""
+    from rasterio.windows import Window
 
-    ``scale`` is network input px per map px at which ``qmap`` was computed; ``margin_px``
-    map px are searched on every side of the candidate.
-    """
-    cell = REFINE_STRIDE / scale  # map px per block3 cell
-    m = int(np.ceil(margin_px / cell))
-    h, w = qmap.shape[1:]
+    cell = FINE_STRIDE / scale  # map px per fine cell
+    m = max(1, int(np.ceil(margin_px / cell)))
+    h, w = query.shape[1:]
     r0, c0 = row - m * cell, col - m * cell
-    size = (h + 2 * m) * REFINE_STRIDE, (w + 2 * m) * REFINE_STRIDE
+    size = ((h + 2 * m) * FINE_STRIDE, (w + 2 * m) * FINE_STRIDE)
     rgb, valid = ref.read(Window(c0, r0, size[1] / scale, size[0] / scale), size)
-    rmap = _normalised(backbone.features(torch.from_numpy(rgb)[None], REFINE_TAP)[0])
-    score = F.conv2d(rmap[None], qmap[None])[0, 0] / (h * w)  # (2m + 1, 2m + 1) mean cosine
-    # offsets whose window reaches masked (outside) pixels cannot be the answer
-    ok = torch.from_numpy(valid.astype(np.float32))[None, None]
-    cover = F.avg_pool2d(ok, REFINE_STRIDE)[0, 0]
-    cover = F.avg_pool2d(cover[None, None], (h, w), stride=1)[0, 0]
-    score = torch.where(cover[: score.shape[0], : score.shape[1]] > 0.95, score, torch.full_like(score, -1.0))
-    k = int(score.argmax())
-    i, j = divmod(k, score.shape[1])
-    s = score.numpy()
+    if valid.mean() < MIN_VALID:
+        return None
+    f = backbone.features(torch.from_numpy(rgb)[None], FINE_TAP)[0]
+    f = f / f.norm(dim=0, keepdim=True).clamp_min(1e-6)
+    s = correlate(f, query) / (h * w)
+    i, j = np.unravel_index(int(s.argmax()), s.shape)
+    border = i in (0, s.shape[0] - 1) or j in (0, s.shape[1] - 1)
     di = _parabola(s[i - 1, j], s[i, j], s[i + 1, j]) if 0 < i < s.shape[0] - 1 else 0.0
     dj = _parabola(s[i, j - 1], s[i, j], s[i, j + 1]) if 0 < j < s.shape[1] - 1 else 0.0
-    return Refinement(col=c0 + (j + dj) * cell, row=r0 + (i + di) * cell, score=float(s[i, j]))
+    return Match(col=c0 + (j + dj) * cell, row=r0 + (i + di) * cell, peak=float(s[i, j]), margin=0.0,
+                 border=bool(border))

@@ -20,7 +20,7 @@ WEIGHTS = ("auto", "packaged", "torchvision")
 #: VGG16 taps: the index into ``features`` whose output is returned. The paper's
 #: "layer 14" is block4_pool (14x14x512 at 224 px) and "layer 18" is block5_pool (7x7x512).
 VGG16_TAPS = {
-    "block1_pool": 4, "block2_pool": 9, "block3_conv3": 15, "block3_pool": 16,
+    "block1_pool": 4, "block2_conv2": 8, "block2_pool": 9, "block3_conv3": 15, "block3_pool": 16,
     "block4_conv3": 22, "block4_pool": 23, "block5_conv3": 29, "block5_pool": 30,
     "layer14": 23, "layer18": 30,
 }
@@ -29,9 +29,9 @@ LITE0_TAPS = {"head": -1}
 #: Every tap name any backbone knows.
 TAPS = tuple(dict.fromkeys([*VGG16_TAPS, *LITE0_TAPS]))
 #: Output stride (input pixels per feature cell) of the taps a feature store can use.
-TAP_STRIDE = {"block3_conv3": 4, "block3_pool": 8, "block4_conv3": 8, "block4_pool": 16, "layer14": 16,
+TAP_STRIDE = {"block2_conv2": 2, "block3_conv3": 4, "block3_pool": 8, "block4_conv3": 8, "block4_pool": 16, "layer14": 16,
               "block5_conv3": 16, "block5_pool": 32, "layer18": 32, "head": 32}
-STORE_LAYERS = tuple(TAP_STRIDE)
+STORE_LAYERS = tuple(t for t in TAP_STRIDE if TAP_STRIDE[t] >= 4)
 
 #: Window descriptors of a feature store (see :mod:`localize.descriptors`).
 DESCRIPTORS = ("compact", "flat")
@@ -39,3 +39,6 @@ DESCRIPTORS = ("compact", "flat")
 STORE_MODES = ("dense", "patch")
 #: FAISS indexes a store may carry.
 FAISS_KINDS = ("flat", "ivf", "ivfpq")
+#: How the evaluation turns its query windows: north-up, at random headings given exactly,
+#: given within a tolerance, or not given at all.
+ROTATE_MODES = ("none", "known", "tolerance", "unknown")
