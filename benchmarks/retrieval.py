@@ -60,6 +60,59 @@ def fetch_missing(work: Path) -> None:
         district_maps(work, None, roles=("reference",))
 
 
+def refinement(b, tmp: Path, store_path: Path, ref: Path, qry: Path, n: int) -> dict:
+    """:func:`side_by_side` on the synthetic district and, when ``../shared`` is there, on the
+    real NAIP 2010 / 2020 pair (500 m windows, 40 queries)."""
+    from localize.featurestore import build_store
+
+    out = {"synthetic_heliopolis": side_by_side(b, store_path, ref, qry, n)}
+    naip = Path(__file__).resolve().parents[2] / "shared" / "data" / "naip"
+    if naip.is_dir():
+        st = build_store(naip / "m_4709963_se_14_1_20100629.tif", tmp / "naip.h5", b, window=100, stride=7,
+                         district="naip")
+        out["naip_2010_2020"] = side_by_side(b, st.path, naip / "m_4709963_se_14_1_20100629.tif",
+                                             naip / "m_4709963_se_14_1_20200831.tif", 40)
+    return out
+
+
+def side_by_side(b, store_path: Path, ref_map: Path, query_map: Path, n: int, seed: int = 0) -> dict:
+    """Refined, north-up queries (seeded random windows of the query map), located by this
+    project's refinement and by the previous one (``legacy_refinement.py``), in turns: seconds
+    per query and errors (metres) of each."""
+    from legacy_refinement import legacy_locate
+
+    from geotiles.geodesy import geodesic_m
+    from localize.evaluation import query_windows
+    from localize.featurestore import FeatureStore
+    from localize.locate import Locator
+
+    out = {"queries": n, "seed": seed}
+    with FeatureStore(store_path) as st, Locator([st], b, refine=True) as loc, DistrictMap(ref_map) as ref:
+        qs = list(query_windows(query_map, st.grid.window_px, n, seed))
+        loc.locate(qs[0].image.rgb, qs[0].told_gsd_m, 0.0)  # warm up both
+        legacy_locate(st, b, ref, qs[0].image.rgb, qs[0].told_gsd_m)
+        times: dict[str, list[float]] = {"new": [], "previous": []}
+        errs: dict[str, list[float]] = {"new": [], "previous": []}
+        for pq in qs:
+            q = pq.image
+            tlon, tlat = q.centre_lonlat()
+            t = time.perf_counter()
+            c = loc.locate(q.rgb, pq.told_gsd_m, 0.0)[0]
+            times["new"].append(time.perf_counter() - t)
+            errs["new"].append(float(geodesic_m(tlon, tlat, c.lon, c.lat)))
+            t = time.perf_counter()
+            lon, lat = legacy_locate(st, b, ref, q.rgb, pq.told_gsd_m)
+            times["previous"].append(time.perf_counter() - t)
+            errs["previous"].append(float(geodesic_m(tlon, tlat, lon, lat)))
+    for k in ("new", "previous"):
+        e = np.array(errs[k])
+        out[k] = {"seconds_per_query": round(float(np.median(times[k])), 3), "median_m": round(float(np.median(e)), 2),
+                  "p90_m": round(float(np.percentile(e, 90)), 1), "recall_10m": round(float(np.mean(e <= 10)), 3),
+                  "recall_100m": round(float(np.mean(e <= 100)), 3)}
+    out["speedup"] = round(out["previous"]["seconds_per_query"] / out["new"]["seconds_per_query"], 2)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=2048, help="District edge, px.")
@@ -68,6 +121,8 @@ def main() -> None:
     ap.add_argument("--queries", type=int, default=20)
     ap.add_argument("--full", action="store_true", help="Index all seven districts at Table 1 sizes.")
     ap.add_argument("--workdir", default=None, help="With --full: keep (and reuse) the rendered maps here.")
+    ap.add_argument("--refinement-only", action="store_true",
+                    help="Only the refinement side by side with the previous method.")
     a = ap.parse_args()
 
     from localize.backbones import load_backbone
@@ -110,6 +165,10 @@ def main() -> None:
     t = time.perf_counter()
     dense = build_store(ref, tmp / "dense.h5", b, district="heliopolis")
     t_dense = time.perf_counter() - t
+    if a.refinement_only:
+        out["refinement_side_by_side"] = refinement(b, tmp, dense.path, ref, qry, a.queries)
+        print(json.dumps(out, indent=2))
+        return
     g = Grid(500, 224, 16)
     with FeatureStore(dense.path) as st, DistrictMap(ref) as m:
         rng = np.random.default_rng(0)
@@ -155,6 +214,7 @@ def main() -> None:
                                    "median_m": round(r["all"]["refined"]["median_m"], 1),
                                    "seconds_per_query": round(r["seconds_per_query"], 2)}
     out["retrieval"] = ev
+    out["refinement_side_by_side"] = refinement(b, tmp, dense.path, ref, qry, a.queries)
 
     with FeatureStore(dense.path) as st, Locator([st], b) as loc, DistrictMap(qry) as m:
         rgb, _ = m.read(Window(100, 100, 500, 500))

@@ -271,7 +271,7 @@ class Locator:
     def position(self, c: Candidate, query: QueryImage, **extra) -> dict:
         """A GeoJSON Point feature of the candidate, with the query's truth and errors in metres
         (geodesic) when it is georeferenced, and ``extra`` properties."""
-        props = {**c.to_dict(), "gsd_m": query.gsd_m, **extra}
+        props = {**c.to_dict(), "gsd_m": query.gsd_m, "gsd_estimate_m": query.gsd_m * c.scale, **extra}
         if query.georeferenced:
             tlon, tlat = query.centre_lonlat()
             props.update(true_lon=tlon, true_lat=tlat, error_m=float(geodesic_m(tlon, tlat, c.lon, c.lat)))
@@ -298,7 +298,7 @@ class _DistrictSearch:
         self.loc, self.store, self.image, self.gsd_m = loc, store, image, gsd_m
         # poses the image is too small for (a window-sized image turned off the quarter turns) are
         # skipped; if none is left, the first one says why
-        fitting = [p for p in poses if covers(image, gsd_m * p.scale, store, p.heading_deg)]
+        fitting = [p for p in poses if self._fits(p)]
         if not fitting:
             to_network(image, gsd_m * poses[0].scale, store, poses[0].heading_deg)
         self.poses, self.probability = fitting, probability
@@ -311,6 +311,9 @@ class _DistrictSearch:
         self._heading_step = (min((b - a) % 360 for a, b in zip(headings, headings[1:] + headings[:1]))
                               if len(headings) > 1 else 0.0)
         self._scale_step = scales[1] - scales[0] if len(scales) > 1 else 0.0
+
+    def _fits(self, p: Pose) -> bool:
+        return covers(self.image, self.gsd_m * p.scale, self.store, p.heading_deg)
 
     def _views(self, poses: list[Pose]) -> np.ndarray:
         return np.stack([to_network(self.image, self.gsd_m * p.scale, self.store, p.heading_deg) for p in poses])
@@ -344,7 +347,7 @@ class _DistrictSearch:
         if ref is None:
             return
         pose = Pose(best.heading_deg, best.scale)
-        if pose == self.poses[best._view]:
+        if pose == self.poses[best._view] or not self._fits(pose):
             q = fine_maps[best._view]
         else:
             q = self._features(self._views([pose]), (FINE_TAP,))[FINE_TAP][0]
@@ -417,6 +420,8 @@ class _DistrictSearch:
             base = getattr(best, attr)
             trial = [Pose(best.heading_deg + (d if attr == "heading_deg" else 0.0),
                           best.scale + (d if attr == "scale" else 0.0)) for d in (-delta, delta)]
+            if not all(self._fits(p) for p in trial):
+                continue
             feats = self._features(self._views(trial), (REFINE_TAP,))[REFINE_TAP]
             peaks = [best.peak]
             moves = []

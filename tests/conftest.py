@@ -33,6 +33,33 @@ def shared_data() -> Path:
     return SHARED
 
 
+@pytest.fixture(scope="session")
+def vgg():
+    """VGG16 with the packaged ImageNet weights."""
+    from localize.backbones import load_backbone
+
+    return load_backbone("vgg16", "packaged")
+
+
+@pytest.fixture(scope="session")
+def heliopolis(tmp_path_factory):
+    """Reference and query renderings of one 768 px synthetic district, as GeoTIFFs in a
+    catalog-style folder ``heliopolis/{reference,query}.tif``: {role: path}."""
+    from geotiles import fetch
+    from geotiles.synthetic import SyntheticCity
+
+    d = tmp_path_factory.mktemp("maps") / "heliopolis"
+    d.mkdir()
+    spec = next(s for s in SyntheticCity("synthetic7", "reference", 768).districts if s.slug == "heliopolis")
+    out = {}
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("DUS_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
+        for role in ("reference", "query"):
+            out[role] = d / f"{role}.tif"
+            fetch(f"synthetic:synthetic7/{role}@768", out[role], bbox=spec.bbox, zoom=17, crop=True, quiet=True)
+    return out
+
+
 @pytest.fixture
 def run_dus(capsys):
     """Run the ``dus`` console script in-process: ``code, out, err = run_dus([...])`` (err stripped)."""

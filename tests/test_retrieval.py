@@ -13,7 +13,6 @@ from rasterio.windows import Window
 
 from geotiles.geodesy import geodesic_m, to_lonlat
 from geotiles.maps import DistrictMap
-from geotiles.synthetic import SyntheticCity
 from localize.backbones import load_backbone
 from localize.errors import PreprocessingMismatch, QueryError, StoreError
 from localize.features import Grid, dense_features, patch_features
@@ -23,26 +22,8 @@ from localize.queries import gsd_from_camera
 
 
 @pytest.fixture(scope="module")
-def vgg():
-    return load_backbone("vgg16", "packaged")
-
-
-@pytest.fixture(scope="module")
-def maps(tmp_path_factory):
-    """Reference and query renderings of one 768 px synthetic district, as GeoTIFFs."""
-    from geotiles import fetch
-
-    d = tmp_path_factory.mktemp("maps") / "heliopolis"
-    d.mkdir()
-    city = SyntheticCity("synthetic7", "reference", 768)
-    spec = next(s for s in city.districts if s.slug == "heliopolis")
-    out = {}
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("DUS_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
-        for role in ("reference", "query"):
-            fetch(f"synthetic:synthetic7/{role}@768", d / f"{role}.tif", bbox=spec.bbox, zoom=17, crop=True, quiet=True)
-            out[role] = d / f"{role}.tif"
-    return out
+def maps(heliopolis):
+    return heliopolis
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from localize.registry import DESCRIPTORS, FAISS_KINDS, STORE_LAYERS, STORE_MODES
+from localize.registry import DESCRIPTORS, FAISS_KINDS, ROTATE_MODES, STORE_LAYERS, STORE_MODES
 
 from .options import (
     WINDOW_PX,
@@ -23,7 +23,7 @@ from .options import (
     weights_option,
 )
 
-top_k_option = click.option("--top-k", type=click.IntRange(1, 100), default=5, show_default=True,
+top_k_option = click.option("--top-k", type=click.IntRange(1, 100), default=10, show_default=True,
                             help="Candidates kept per query (and refined, with refinement).")
 stores_option = click.option("--store", "stores", multiple=True, required=True,
                              type=click.Path(dir_okay=False, path_type=Path),
@@ -66,17 +66,31 @@ def index_cmd(map_path, output, window, stride, tap, mode, descriptor, dims, fai
     click.echo(s.line())
 
 
+heading_tolerance_option = click.option(
+    "--heading-tolerance", "heading_tolerance_deg", type=click.FloatRange(0, 180), default=None,
+    help="The heading is known within +- this many degrees: rotations within it are searched, and the "
+         "rest estimated [locate: 0, exact; evaluate-retrieval: 15].")
+
+
 @click.command("locate")
 @stores_option
 @classifier_option
-@click.argument("images", nargs=-1, required=True, type=existing_file())
+@click.argument("images", nargs=-1, type=existing_file())
+@click.option("--cameras", "camera_table", type=existing_file(), default=None,
+              help="CSV of per-image readings: an image column and any of heading, altitude, fov, gsd; its "
+                   "images are located too.")
 @click.option("--gsd", "gsd_m", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="Ground metres per image pixel [default: a GeoTIFF's own].")
+              help="Ground metres per image pixel [default: a GeoTIFF's own, or from altitude and field of view].")
 @click.option("--altitude", type=click.FloatRange(min=0, min_open=True), default=None, help="Height above ground, m.")
 @click.option("--fov", type=click.FloatRange(0, 180, min_open=True, max_open=True), default=None,
               help="Horizontal field of view, degrees.")
-@click.option("--heading", type=float, default=None, help="Where the image's top points, degrees clockwise from "
-              "north [default: try four headings].")
+@click.option("--heading", type=float, default=None, help="Where the images' top points, degrees clockwise from "
+              "north [default: the images' own or the table's, else unknown: the whole circle is searched].")
+@heading_tolerance_option
+@click.option("--scale-tolerance", type=click.FloatRange(0, 0.5, max_open=True), default=0.0, show_default=True,
+              help="The GSD (or altitude) is known within this fraction: scales within it are searched, the rest "
+                   "estimated.")
+@click.option("--no-metadata", is_flag=True, help="Ignore the images' own EXIF and XMP readings.")
 @top_k_option
 @click.option("--refine", is_flag=True, help="Register the top-k candidates against the map (metre level).")
 @click.option("--footprint", is_flag=True, help="Add the predicted ground polygon.")
@@ -84,34 +98,49 @@ def index_cmd(map_path, output, window, stride, tap, mode, descriptor, dims, fai
 @weights_option
 @output_option
 @overwrite_option
-def locate_cmd(stores, model_path, images, gsd_m, altitude, fov, heading, top_k, refine, footprint, backbone, weights,
-               output, overwrite):
-    """Localize IMAGES (GeoTIFF, PNG, JPEG) and write their positions as RFC 7946 GeoJSON."""
+def locate_cmd(stores, model_path, images, camera_table, gsd_m, altitude, fov, heading, heading_tolerance_deg,
+               scale_tolerance, no_metadata, top_k, refine, footprint, backbone, weights, output, overwrite):
+    """Localize IMAGES (GeoTIFF, PNG, JPEG) and write their positions as RFC 7946 GeoJSON.
+
+    What is known of each image comes from its own metadata (EXIF focal length; DJI XMP yaw and
+    relative altitude), then the --cameras table, then the options, each overriding the one before.
+    """
     from geotiles.files import check_output_path
     from geotiles.geodesy import feature_collection, polygon_feature, write_geojson
     from localize.backbones import load_backbone
     from localize.classifier import DistrictClassifier
     from localize.featurestore import FeatureStore
     from localize.locate import Locator
-    from localize.queries import read_query
+    from localize.queries import CameraReading, image_metadata, read_camera_table, read_query
 
     check_output_path(output, overwrite)
-    if (altitude is None) != (fov is None):
-        raise click.UsageError("--altitude and --fov go together")
+    table = read_camera_table(camera_table) if camera_table else {}
+    todo = list(dict.fromkeys([*images, *table]))
+    if not todo:
+        raise click.UsageError("give IMAGES, or a --cameras table that lists them")
+    flags = CameraReading(heading_deg=heading, altitude_m=altitude, fov_deg=fov, gsd_m=gsd_m).check("options")
+    queries = []
+    for p in todo:
+        base = CameraReading() if no_metadata else image_metadata(p)
+        queries.append(read_query(p, base.merged(table.get(Path(p), CameraReading())).merged(flags)))
     opened = [FeatureStore(s) for s in stores]
     b = load_backbone(backbone, weights)
     clf = DistrictClassifier.load(model_path) if model_path else None
     feats = []
     with Locator(opened, b, clf, top_k=top_k, refine=refine) as loc:
-        for p in images:
-            q = read_query(p, gsd_m, altitude, fov)
-            best = loc.locate(q.rgb, q.gsd_m, heading)[0]
-            feat = loc.position(best, q, image=str(p))
+        for q in queries:
+            tol = heading_tolerance_deg or 0.0
+            best = loc.locate(q.rgb, q.gsd_m, q.heading_deg, heading_tolerance_deg=tol,
+                              scale_tolerance=scale_tolerance)[0]
+            feat = loc.position(best, q, image=q.name, told_heading_deg=q.heading_deg,
+                                heading_tolerance_deg=tol if q.heading_deg is not None else None,
+                                scale_tolerance=scale_tolerance)
             feats.append(feat)
             if footprint:
-                feats.append(polygon_feature(loc.footprint(best), {"image": str(p), "kind": "footprint"}))
+                feats.append(polygon_feature(loc.footprint(best), {"image": q.name, "kind": "footprint"}))
             props = feat["properties"]
-            click.echo(json.dumps({k: props[k] for k in ("image", "district", "lon", "lat", "score", "refined")}
+            click.echo(json.dumps({k: props[k] for k in ("image", "district", "lon", "lat", "score", "refined",
+                                                         "confidence", "heading_deg")}
                                   | ({"error_m": round(props["error_m"], 2)} if "error_m" in props else {})))
     write_geojson(feature_collection(feats), output, overwrite=overwrite)
 
@@ -127,23 +156,35 @@ def locate_cmd(stores, model_path, images, gsd_m, altitude, fov, heading, top_k,
 @click.option("--refine/--no-refine", default=True, show_default=True)
 @classifier_option
 @seed_option
-@out_dir_option("Writes retrieval.json, retrieval.md and positions.geojson here.")
+@click.option("--rotate", type=click.Choice(ROTATE_MODES), default=ROTATE_MODES[0], show_default=True,
+              help="Query windows north-up, or turned to random headings that the locator is told exactly "
+                   "(known), within --heading-tolerance (tolerance), or not at all (unknown).")
+@heading_tolerance_option
+@click.option("--scale-error", type=click.FloatRange(0, 0.5, max_open=True), default=0.0, show_default=True,
+              help="Tell the locator each query's GSD off by up to this fraction (and that it may be).")
+@out_dir_option("Writes retrieval.json, retrieval.md, retrieval.png and positions.geojson here.")
 @backbone_option()
 @weights_option
 @quiet_option
-def evaluate_retrieval_cmd(stores, query_maps, per_district, top_k, refine, model_path, seed, out_dir, backbone,
-                           weights, quiet):
-    """Errors in metres of random query-provider windows against the stores (Tables 3 and 4)."""
+def evaluate_retrieval_cmd(stores, query_maps, per_district, top_k, refine, model_path, seed, rotate,
+                           heading_tolerance_deg, scale_error, out_dir, backbone, weights, quiet):
+    """Errors in metres of random query-provider windows against the stores (Tables 3 and 4).
+
+    Writes retrieval.json (figures, per-query records, precision and recall by confidence),
+    retrieval.md (the table), retrieval.png (a histogram of the errors) and positions.geojson.
+    """
     from localize.backbones import load_backbone
     from localize.classifier import DistrictClassifier
-    from localize.evaluation import evaluate_retrieval, write_evaluation
+    from localize.evaluation import Protocol, evaluate_retrieval, write_evaluation
 
     if len(stores) != len(query_maps):
         raise click.UsageError(f"{len(stores)} --store for {len(query_maps)} --query-map: give them in pairs")
     b = load_backbone(backbone, weights)
     clf = DistrictClassifier.load(model_path) if model_path else None
+    protocol = Protocol(rotate, 15.0 if heading_tolerance_deg is None else heading_tolerance_deg, scale_error)
     r = evaluate_retrieval(list(zip(stores, query_maps)), b, per_district=per_district, top_k=top_k, refine=refine,
-                           seed=seed, classifier=clf, log=None if quiet else (lambda m: click.echo(m, err=True)))
+                           seed=seed, classifier=clf, protocol=protocol,
+                           log=None if quiet else (lambda m: click.echo(m, err=True)))
     out_dir.mkdir(parents=True, exist_ok=True)
     write_evaluation(r, out_dir / "retrieval.json")
     a = r["results"]["all"]
