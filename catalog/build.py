@@ -170,7 +170,7 @@ def index_tasks(cat: DistrictCatalog, d: District, quiet: bool = True) -> list[T
 
 
 #: The retrieval stage: jittered query-provider windows against every district's store.
-RETRIEVAL_PARAMS = {"per_district": 6, "top_k": 5, "refine": True, "seed": 0}
+RETRIEVAL_PARAMS = {"per_district": 6, "top_k": 10, "refine": True, "seed": 0}
 
 
 def retrieval_tasks(cat: DistrictCatalog, districts: list[District], quiet: bool = True,

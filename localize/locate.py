@@ -32,7 +32,7 @@ from .backbones import Backbone
 from .errors import QueryError, StoreError
 from .featurestore import FeatureStore
 from .queries import QueryImage
-from .refine import FINE_TAP, REFINE_TAP, Match, fine_search
+from .refine import FINE_TAP, REFINE_TAP, fine_search
 
 #: Headings tried when none is given, and the widest step inside a heading tolerance (degrees).
 ROTATION_STEP_DEG = 15.0
@@ -306,8 +306,8 @@ class _DistrictSearch:
         self.search_px = loc.search_px if loc.search_px is not None else 2 * stride
         self.nms_px = loc.nms_px if loc.nms_px is not None else 3 * stride
         self.taps = (store.meta["tap"], REFINE_TAP, FINE_TAP) if loc.refine else (store.meta["tap"],)
-        headings = sorted({p.heading_deg for p in poses})
-        scales = sorted({p.scale for p in poses})
+        headings = sorted({p.heading_deg for p in self.poses})
+        scales = sorted({p.scale for p in self.poses})
         self._heading_step = (min((b - a) % 360 for a, b in zip(headings, headings[1:] + headings[:1]))
                               if len(headings) > 1 else 0.0)
         self._scale_step = scales[1] - scales[0] if len(scales) > 1 else 0.0
@@ -336,7 +336,7 @@ class _DistrictSearch:
             found = [c for c in cands if c.refined]
             if found:
                 best = max(found, key=lambda c: c.support)
-                self._residuals(best, qcells[best._view])
+                self._residuals(best)
                 self._fine(best, feats[FINE_TAP])
         return cands
 
@@ -355,9 +355,7 @@ class _DistrictSearch:
         m = fine_search(self.loc.backbone, ref, q, best.col, best.row, self.store.grid.scale,
                         2 * self.store.reference.cell_px)
         if m is not None and not m.border:
-            support, conf, peak = best.support, best.confidence, best.peak
-            self._move(best, m)
-            best.support, best.confidence, best.peak = support, conf, peak
+            self._place(best, m.col, m.row)
 
     def _distinct(self, idx: np.ndarray, score: np.ndarray) -> list[Candidate]:
         """The best windows over every pose, thinned so no two are within ``nms_px``."""
@@ -396,18 +394,19 @@ class _DistrictSearch:
                 best, view = m, v
         if best is not None:
             c._view, c.heading_deg, c.scale = view, self.poses[view].heading_deg, self.poses[view].scale
-            self._move(c, best)
+            c.peak, c.refined = best.peak, True
+            c.support, c.confidence = best.margin + SCORE_WEIGHT * c.score, confidence(best.margin)
+            self._place(c, best.col, best.row)
 
-    def _move(self, c: Candidate, m: Match) -> None:
+    def _place(self, c: Candidate, col: float, row: float) -> None:
+        """Move a candidate's window to upper-left (col, row) map px."""
         st, g = self.store, self.store.grid
-        c.col, c.row, c.peak, c.refined = m.col, m.row, m.peak, True
-        c.support = m.margin + SCORE_WEIGHT * c.score
-        c.confidence = confidence(m.margin)
-        x, y = st.georef.window_centre(m.col, m.row, g.window_px)
-        lon, lat = st.georef.lonlat(m.col + g.window_px / 2, m.row + g.window_px / 2)
+        c.col, c.row = col, row
+        x, y = st.georef.window_centre(col, row, g.window_px)
+        lon, lat = st.georef.lonlat(col + g.window_px / 2, row + g.window_px / 2)
         c.x, c.y, c.lon, c.lat = float(x), float(y), float(lon), float(lat)
 
-    def _residuals(self, best: Candidate, qcells: torch.Tensor) -> None:
+    def _residuals(self, best: Candidate) -> None:
         """Estimate the heading and scale left over by the pose grid: poses half a step either side
         of the best one, searched close around its position; a parabola through the three peaks."""
         steps = []
@@ -436,6 +435,5 @@ class _DistrictSearch:
                 setattr(best, attr, (base + off * delta) % 360.0 if attr == "heading_deg" else base + off * delta)
                 k = int(np.argmax(peaks))
                 if k:  # a half-step pose fits better: its position too
-                    support, conf = best.support, best.confidence
-                    self._move(best, moves[k - 1])
-                    best.support, best.confidence = max(support, best.support), max(conf, best.confidence)
+                    best.peak = moves[k - 1].peak
+                    self._place(best, moves[k - 1].col, moves[k - 1].row)

@@ -54,7 +54,7 @@ def test_town_classification_with_spatial_split(town_maps, tmp_path, gsd_m):
 
 @pytest.mark.slow
 def test_naip_cross_date_retrieval(shared_data, tmp_path):
-    from localize.evaluation import evaluate_retrieval
+    from localize.evaluation import Protocol, evaluate_retrieval
     from localize.featurestore import build_store
 
     naip = shared_data / "naip"
@@ -63,10 +63,15 @@ def test_naip_cross_date_retrieval(shared_data, tmp_path):
     # the stride is one block4 cell (7.1 px, 36 m): a dense store costs the same at any stride
     s = build_store(naip / "m_4709963_se_14_1_20100629.tif", tmp_path / "naip.h5", b, window=100, stride=7,
                     district="naip")
-    r = evaluate_retrieval([(s.path, naip / "m_4709963_se_14_1_20200831.tif")], b, per_district=12,
-                           refine=True)["results"]["all"]
-    # measured here (20 queries): retrieval median 16.8 m, refined median 3.1 m; the rural
-    # fields repeat, so a few queries land far away and the mean is much higher
-    assert r["retrieval"]["median_m"] <= 50, r
-    assert r["refined"]["median_m"] <= 10, r
+    query_map = naip / "m_4709963_se_14_1_20200831.tif"
+    r = evaluate_retrieval([(s.path, query_map)], b, per_district=20, refine=True)["results"]["all"]
+    # measured here (3 seeds x 40 queries, README): refined median 2.5 m, 83% within 10 m; the rural
+    # fields repeat and some lakes grew between the dates, so a few queries land far away
+    assert r["retrieval"]["median_m"] <= 30, r
+    assert r["refined"]["median_m"] <= 5 and r["refined"]["recall_10m"] >= 0.7, r
     assert np.isfinite(r["refined"]["mean_m"])
+    # turned to random headings, given exactly: sqrt(2)-wide queries
+    r = evaluate_retrieval([(s.path, query_map)], b, per_district=10, refine=True, seed=1,
+                           protocol=Protocol(rotate="known"))["results"]["all"]
+    assert r["refined"]["median_m"] <= 8 and r["refined"]["recall_25m"] >= 0.6, r
+    assert r["heading_error_deg"]["median"] <= 3, r

@@ -82,7 +82,8 @@ def test_poses():
 def test_any_heading_and_a_wrong_gsd_are_recovered(store300, heliopolis, vgg, rotate, tolerance, scale):
     protocol = Protocol(rotate=rotate, heading_tolerance_deg=tolerance or 15.0, scale_error=scale)
     with FeatureStore(store300) as st, Locator([st], vgg, refine=True) as loc:
-        for pq in query_windows(heliopolis["query"], 300, 2, seed=3, protocol=protocol):
+        # the whole circle is 24 poses per query: one query there, two elsewhere
+        for pq in query_windows(heliopolis["query"], 300, 1 if rotate == "unknown" else 2, seed=3, protocol=protocol):
             q = pq.image
             assert q.rgb.shape[0] == int(np.ceil(300 * 2 ** 0.5))  # wide enough to turn
             best = loc.locate(q.rgb, pq.told_gsd_m, pq.told_heading_deg, heading_tolerance_deg=pq.heading_tolerance_deg,
