@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from geotiles import interrupts
 from localize.registry import DEFAULT_BACKBONE
 
 from .errors import UnknownStage
@@ -57,6 +58,37 @@ def _projection_of(path: Path) -> dict[str, Any]:
                 "shape": [ds.height, ds.width]}
 
 
+#: The provider prefix of a district made from local GeoTIFFs (:meth:`DistrictCatalog.add_maps`).
+LOCAL_PROVIDER = "file:"
+#: Windows and strides of the stages are given in pixels at this zoom and sized on the ground.
+WINDOW_ZOOM = 17
+
+
+def ground_px(map_path: Path, px: int) -> int:
+    """``px`` pixels of zoom :data:`WINDOW_ZOOM` as pixels of the map at ``map_path``, by their
+    ground size at the map's latitude: a zoom-17 map keeps ``px``, a 5 m/px map at 47 N gets
+    ``px`` * 0.81 / 5. Windows stay the same ground size (500 px: 515 m over Cairo) whatever
+    the map's resolution."""
+    from geotiles.maps import DistrictMap
+    from geotiles.tilemath import gsd_m_at
+
+    if px == 0:
+        return 0
+    with DistrictMap(map_path) as m:
+        lat = float(m.lonlat(m.width / 2, m.height / 2)[1])
+        return max(1, round(px * gsd_m_at(lat, WINDOW_ZOOM) / m.gsd_m))
+
+
+def on_ground(map_path: Path, params: dict[str, Any], keys: tuple[str, ...]) -> dict[str, Any]:
+    """``params`` with the pixel sizes under ``keys`` sized on the ground (:func:`ground_px`)."""
+    from geotiles.samplers import MIN_WINDOW_PX
+
+    out = {**params, **{k: ground_px(map_path, params[k]) for k in keys}}
+    if "window" in keys:
+        out["window"] = max(MIN_WINDOW_PX, out["window"])
+    return out
+
+
 def fetch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True) -> list[Task]:
     """The fetch stage: one district map per role, cut to the district's polygon."""
     from shapely.geometry import shape
@@ -67,6 +99,8 @@ def fetch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True) -> list[T
 
     tasks = []
     for role, provider in sorted(d.providers.items()):
+        if provider.startswith(LOCAL_PROVIDER):
+            continue  # a local map, copied in and recorded by ``dus catalog add``
         path = cat.root / d.slug / f"{role}.tif"
         params = {"stage": "fetch", "provider": provider, "zoom": d.zoom, "geometry": d.geometry, "crop": True}
 
@@ -96,7 +130,7 @@ def patch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True) -> list[T
         art = d.artefacts.get(f"{role}-map")
         if art is None:
             continue
-        p = PATCH_PARAMS.get(role, PATCH_PARAMS["reference"])
+        p = on_ground(art.path, PATCH_PARAMS.get(role, PATCH_PARAMS["reference"]), ("window", "stride", "jitter"))
         params = {"stage": "patches", "map_sha256": art.sha256, **p}
 
         def run(out: Path, src=art.path, p=p) -> None:
@@ -154,7 +188,7 @@ def index_tasks(cat: DistrictCatalog, d: District, quiet: bool = True) -> list[T
     art = d.artefacts.get("reference-map")
     if art is None:
         return []
-    p = INDEX_PARAMS
+    p = on_ground(art.path, INDEX_PARAMS, ("window", "stride"))
     params = {"stage": "index", "map_sha256": art.sha256, **p}
 
     def run(out: Path) -> None:
@@ -235,6 +269,7 @@ def build(root: str | Path, *, stages: list[str] | None = None, jobs: int = 1, q
                 todo.append(t)
 
         def do(task: Task) -> str:
+            interrupts.check()
             projection = task.run(task.path)
             with lock:
                 if task.slug is None:
@@ -244,17 +279,27 @@ def build(root: str | Path, *, stages: list[str] | None = None, jobs: int = 1, q
                                projection=projection)
             return f"{task.slug or cat.root.name}/{task.key}"
 
-        with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
-            futures = [pool.submit(do, t) for t in todo]
-            try:
-                for fut in as_completed(futures):
-                    name = fut.result()
-                    report.built.append(name)
-                    if log:
-                        log(f"[{stage}] {len(report.built)}/{len(todo)} {name}")
-            except BaseException:
-                for f in futures:
-                    f.cancel()
-                raise
+        first = len(report.built)
+
+        def done(name: str) -> None:
+            report.built.append(name)
+            if log:
+                log(f"[{stage}] {len(report.built) - first}/{len(todo)} {name}")
+
+        if jobs <= 1:
+            # in the main thread: an interrupt stops the running task itself (its temporary file
+            # is removed) and never lands inside a pool's bookkeeping
+            for t in todo:
+                done(do(t))
+            continue
+        pool = ThreadPoolExecutor(max_workers=jobs)
+        futures = [pool.submit(do, t) for t in todo]
+        try:
+            for fut in as_completed(futures):
+                done(fut.result())
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown()
     report.seconds = time.perf_counter() - t0
     return report

@@ -61,8 +61,9 @@ def sample_windows(path: Path, size: int, stride: int) -> list[np.ndarray]:
 
 
 def run_demo(out: str | Path = "demo-out", *, size_px: int = DEMO_SIZE_PX, jobs: int = 2, quiet: bool = False,
-             backbone: str = FAST_BACKBONE, log: Callable[[str], None] = print) -> dict:
-    """Run the demo into ``out`` (its ``catalog`` folder is made anew) and return the report."""
+             backbone: str = FAST_BACKBONE, flight: bool = True, log: Callable[[str], None] = print) -> dict:
+    """Run the demo into ``out`` (its ``catalog`` folder is made anew) and return the report;
+    ``flight`` adds the flight stage (:func:`flight_stage`)."""
     from localize.baselines import colour_histogram_baseline
 
     t0 = time.perf_counter()
@@ -113,6 +114,8 @@ def run_demo(out: str | Path = "demo-out", *, size_px: int = DEMO_SIZE_PX, jobs:
     }
     report["stages"]["classifier"] = classifier_stage(cat, out, backbone, log)
     report["stages"]["retrieval"] = retrieval_stage(cat, out, log)
+    if flight:
+        report["stages"]["flight"] = flight_stage(out, log=log)
     report["seconds"] = round(time.perf_counter() - t0, 1)
     atomic_write_text(out / "report.json", json.dumps(report, indent=2) + "\n")
     atomic_write_text(out / "report.md", markdown_report(report))
@@ -153,11 +156,89 @@ def retrieval_stage(cat: DistrictCatalog, out: Path, log: Callable[[str], None])
             "positions": "positions.geojson", "seconds": round(time.perf_counter() - t, 1)}
 
 
+#: The demo's flight: two 1024 px districts of the adjoining city (whatever the demo's district
+#: size), from 240 m west of the first's middle to 100 m east of the second's, at the paper's
+#: camera, default faults.
+FLIGHT_DISTRICTS = ("sheikh-zayed", "nasr-city")
+FLIGHT_SIZE_PX = 1024
+FLIGHT_FRAMES, FLIGHT_SEED = 36, 0
+#: Every this many frames is also localized on its own (a full search), for the comparison.
+SINGLE_EVERY = 6
+
+
+def flight_stage(out: Path, *, single_every: int = SINGLE_EVERY, log: Callable[[str], None] = print) -> dict:
+    """A short flight across a district boundary: ``dus fly`` over two districts of the adjoining
+    city (its own catalog, built to the index stage), then ``dus track`` with every frame also
+    localized on its own (every sixth frame)."""
+    import math
+
+    from localize.backbones import load_backbone
+    from localize.featurestore import FeatureStore
+    from localize.flight import FlightPlan, fly, read_flight
+    from localize.locate import Locator
+    from localize.track import TrackOptions, summarize, track_flight
+    from localize.trackreport import write_track
+
+    from .build import INDEX_PARAMS
+    from .flights import query_maps, reference_maps, store_paths
+
+    t = time.perf_counter()
+    root = out / "flight-catalog"
+    if root.exists():
+        shutil.rmtree(root)
+    DistrictCatalog.init(root, "adjoining7", size_px=FLIGHT_SIZE_PX)
+    build(root, stages=["fetch", "index"], districts=list(FLIGHT_DISTRICTS), quiet=True)
+    cat = DistrictCatalog.open(root)
+    a, b = (cat.district(s).bbox for s in FLIGHT_DISTRICTS)
+    lat = 0.5 * (a[1] + a[3])
+    deg_m = 1 / (111_320 * math.cos(math.radians(lat)))
+    path = ((0.5 * (a[0] + a[2]) - 240 * deg_m, lat + 0.0004), (0.5 * (b[0] + b[2]) + 100 * deg_m, lat - 0.0004))
+    maps = query_maps(cat)
+    try:
+        plan = FlightPlan(path=path, frames=FLIGHT_FRAMES, seed=FLIGHT_SEED)
+        fs = fly(plan, maps, out / "flight", overwrite=True)
+    finally:
+        for m in maps.values():
+            m.close()
+    stores = [FeatureStore(p) for p in store_paths(cat).values()]
+    with Locator(stores, load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"]), refine=True) as loc:
+        opts = TrackOptions(single_frame=single_every > 0, single_every=max(1, single_every))
+        frames = track_flight(read_flight(out / "flight"), loc, opts)
+    s = summarize(frames)
+    write_track(frames, s, out / "track.geojson", reference_maps(cat))
+    e, one = s.error_m, s.single_error_m
+    log(f"flight: {fs.frames} frames over {', '.join(fs.districts)}; district accuracy {s.district_accuracy:.1%}, "
+        f"track median {e.get('median', float('nan')):.1f} m (single frames {one.get('median', float('nan')):.1f} m)")
+    return {"frames": fs.frames, "length_m": round(fs.length_m), "speed_mps": round(plan.speed, 1),
+            "districts": fs.districts, "altitude_m": plan.camera.altitude_m, "fov_deg": plan.camera.fov_deg,
+            "seed": FLIGHT_SEED, "converged_at": s.converged_at, "fixes": s.fixes, "tracked": s.tracked,
+            "district_accuracy": s.district_accuracy, "single_district_accuracy": s.single_district_accuracy,
+            "track_error_m": e, "single_error_m": one, "seconds_per_frame": s.seconds_per_frame,
+            "track": "track.geojson", "seconds": round(time.perf_counter() - t, 1)}
+
+
 def _patch_count(path: str) -> int:
     import h5py
 
     with h5py.File(path) as h5:
         return int(h5["label"].shape[0])
+
+
+def _flight_md(f: dict) -> str:
+    def fig(d: dict, key: str, fmt: str = "{:.1f}") -> str:
+        return fmt.format(d[key]) if d and d.get(key) is not None else "-"
+
+    e, one = f["track_error_m"], f["single_error_m"]
+    rows = [f"{f['frames']} frames along {f['length_m']} m at {f['speed_mps']} m/s over "
+            f"{', '.join(f['districts'])} (adjoining districts), camera at {f['altitude_m']:.0f} m with a "
+            f"{f['fov_deg']:.0f} degree field of view, default faults (compass, altimeter, tilt, blur, exposure), "
+            f"seed {f['seed']}. The filter converged at frame {f['converged_at']}; errors from there on.", "",
+            "| | district accuracy | median (m) | p90 (m) | max (m) | within 25 m |", "|---|---|---|---|---|---|",
+            f"| single frames | {fig(f, 'single_district_accuracy', '{:.1%}')} | {fig(one, 'median')} | "
+            f"{fig(one, 'p90')} | {fig(one, 'max')} | {fig(one, 'within_25m', '{:.0%}')} |",
+            f"| tracked | {fig(f, 'district_accuracy', '{:.1%}')} | {fig(e, 'median')} | {fig(e, 'p90')} | "
+            f"{fig(e, 'max')} | {fig(e, 'within_25m', '{:.0%}')} |"]
+    return "\n".join(rows)
 
 
 def markdown_report(r: dict) -> str:
@@ -192,6 +273,10 @@ def markdown_report(r: dict) -> str:
                   "The query rendering is misregistered by 4.3 m on purpose, so a few metres is the floor. "
                   "Predicted positions: [positions.geojson](positions.geojson).", "",
                   (Path(r["out"]) / "retrieval.md").read_text() if "out" in r else "", ""]
+    f = r["stages"].get("flight")
+    if f:
+        lines += ["## A flight across a district boundary", "", _flight_md(f), "",
+                  "![track](track-map.png)", "", "![errors](track-errors.png)", ""]
     for name, s in r["stages"].items():
         lines.append(f"- stage `{name}`: {s}")
     lines += ["", f"Total: {r['seconds']} s.", ""]

@@ -22,7 +22,7 @@ class DistrictTemplate:
     size_px: tuple[int, int] | None = None
 
 
-PRESETS = ("cairo7", "synthetic7")
+PRESETS = ("cairo7", "synthetic7", "adjoining7")
 #: What a district's providers stand for: ``reference`` is the map the drone carries,
 #: ``query`` stands in for drone footage (the synthetic city renders the same two).
 __all__ = ["PRESETS", "ROLES", "DistrictTemplate", "preset_districts"]
@@ -34,17 +34,17 @@ def preset_districts(
     """The districts of a preset.
 
     ``cairo7``: the real districts at Table 1 sizes (zoom 17), Google as reference, Bing as query.
-    ``synthetic7``: the synthetic city at the same places; ``size_px`` (default the demo size) or,
+    ``synthetic7``: the synthetic city at the same places (``adjoining7``: packed edge to edge); ``size_px`` (default the demo size) or,
     with ``full``, Table 1 sizes. ``providers`` overrides the role -> provider map (the demo points
     it at its loopback servers).
     """
     if preset == "cairo7":
         specs, prov = list(CAIRO7), {"reference": "google", "query": "bing"}
-    elif preset == "synthetic7":
+    elif preset in ("synthetic7", "adjoining7"):
         size = None if full else (size_px or DEMO_SIZE_PX)
-        specs = city_districts("synthetic7", size)
+        specs = city_districts(preset, size)
         tag = "full" if size is None else str(size)
-        prov = {r: f"{SPEC_PREFIX}synthetic7/{r}@{tag}" for r in ROLES}
+        prov = {r: f"{SPEC_PREFIX}{preset}/{r}@{tag}" for r in ROLES}
     else:
         raise UnknownPreset(f"unknown preset {preset!r}: use one of {', '.join(PRESETS)}")
     prov = {**prov, **(providers or {})}

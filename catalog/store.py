@@ -31,7 +31,7 @@ from shapely.geometry import box, mapping, shape
 from geotiles import __version__
 from geotiles.files import atomic_write_bytes, sha256_file
 
-from .errors import CatalogExists, CatalogNotFound, CorruptCatalog, DistrictNotFound, InvalidSlug
+from .errors import CatalogError, CatalogExists, CatalogNotFound, CorruptCatalog, DistrictNotFound, InvalidSlug
 from .presets import DistrictTemplate, preset_districts
 
 _SLUG = re.compile(r"^[a-z0-9](?:[a-z0-9-]{0,62}[a-z0-9])?$")
@@ -158,6 +158,46 @@ class DistrictCatalog:
         t = DistrictTemplate(slug, name, tuple(area.bounds), dict(providers), zoom, style)
         self._add(t, mapping(area))
         self.save()
+        return self.district(slug)
+
+    def add_maps(self, slug: str, name: str, maps: dict[str, str | Path], geometry: dict | None = None) -> District:
+        """Add a district from local GeoTIFFs, one per role (``reference``, ``query``).
+
+        Each map is checked (georeferenced, RGB), copied into the district's folder as
+        ``<role>.tif`` and recorded as its ``<role>-map`` artefact, so the build starts from
+        it instead of fetching tiles. The district's polygon is ``geometry`` (lon/lat) or the
+        reference map's extent; its zoom is the coarsest whose pixels are as fine as the map's.
+        """
+        from geotiles.files import atomic_copy
+        from geotiles.maps import DistrictMap
+        from geotiles.tilemath import zoom_for_gsd
+
+        check_slug(slug)
+        if "reference" not in maps:
+            raise CatalogError("a district from local maps needs a reference map")
+        with DistrictMap(maps["reference"]) as ref:
+            outline = ref.outline()
+            lat = float(ref.lonlat(ref.width / 2, ref.height / 2)[1])
+            zoom = zoom_for_gsd(lat, ref.gsd_m)
+        for path in maps.values():
+            DistrictMap(path).close()
+        geom = geometry or outline
+        t = DistrictTemplate(slug, name, tuple(shape(geom).bounds),
+                             {role: f"file:{Path(p).name}" for role, p in maps.items()}, zoom)
+        self._add(t, geom)
+        self.save()
+        folder = self.district_dir(slug)
+        for role, src in sorted(maps.items()):
+            out = folder / f"{role}.tif"
+            atomic_copy(src, out)
+            with DistrictMap(out) as m:
+                epsg = m.crs.to_epsg()
+                projection = {"code": f"EPSG:{epsg}" if epsg else m.crs.to_wkt(),
+                              "transform": list(m.transform)[:6], "shape": [m.height, m.width]}
+            self.record(slug, f"{role}-map", out, ["data", role],
+                        {"parameters": {"stage": "fetch", "provider": f"file:{Path(src).name}", "zoom": zoom,
+                                        "geometry": json.loads(json.dumps(geom)), "crop": False}},
+                        projection=projection)
         return self.district(slug)
 
     def _item(self, slug: str) -> pystac.Item:

@@ -182,6 +182,14 @@ class DistrictMap:
         """True ground metres per pixel at the map's centre (geodesic, WGS84)."""
         return self.georef.gsd_m(self.width / 2, self.height / 2)
 
+    def outline(self, points_per_side: int = 8) -> dict:
+        """The map's extent as a GeoJSON Polygon (lon/lat), edges densified."""
+        t = np.linspace(0.0, 1.0, points_per_side, endpoint=False)
+        w, h = self.width, self.height
+        cols = np.concatenate([t * w, np.full_like(t, w), (1 - t) * w, np.zeros_like(t)])
+        rows = np.concatenate([np.zeros_like(t), t * h, np.full_like(t, h), (1 - t) * h])
+        return polygon(*self.lonlat(cols, rows))
+
     # pixel positions to coordinates: see :class:`Georef`
     def xy(self, col, row) -> tuple[np.ndarray, np.ndarray]:
         return self.georef.xy(col, row)

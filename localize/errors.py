@@ -34,3 +34,7 @@ class StoreError(LocalizeError, OSError):
 
 class QueryError(LocalizeError, ValueError):
     """A query image that cannot be localized as given (unreadable, too small, no scale)."""
+
+
+class FlightError(LocalizeError, ValueError):
+    """A flight that cannot be flown or tracked as given (bad path, camera, or flight folder)."""

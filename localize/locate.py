@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 import torch
 
-from geotiles.geodesy import geodesic_m, point_feature
+from geotiles.geodesy import from_lonlat, geodesic_m, point_feature
 from geotiles.maps import DistrictMap
 
 from .backbones import Backbone
@@ -43,6 +43,10 @@ SCALE_STEP = 0.05
 SCORE_WEIGHT = 0.1
 #: Margin at which confidence reaches 1 - 1/e.
 MARGIN_SCALE = 0.02
+#: Map px each quadrant is searched around (a 5 degree turn moves a quadrant 11 px in a 500 px window).
+QUADRANT_SEARCH_PX = 24.0
+#: How a quadrant fit's turn (clockwise, map px) corrects the assumed heading.
+TURN_SIGN = 1.0
 #: Forward passes at once (bounds memory when many poses are tried).
 BATCH = 8
 
@@ -184,11 +188,13 @@ class Locator:
     search_px, nms_px:
         Map px searched around each candidate, and the distance below which two candidates
         are the same place [defaults: two and three store strides].
+    fine:
+        With ``refine``, end with the fine stage (block2 maps read from the reference map).
     """
 
     def __init__(self, stores: list[FeatureStore], backbone: Backbone, classifier=None, *, top_k: int = 10,
                  refine: bool = False, unsure: float = 0.6, search_px: float | None = None,
-                 nms_px: float | None = None) -> None:
+                 nms_px: float | None = None, fine: bool = True) -> None:
         if not stores:
             raise StoreError("no feature store given")
         if refine and REFINE_TAP not in backbone.taps:
@@ -201,7 +207,7 @@ class Locator:
         self.stores = {s.district: s for s in stores}
         self.backbone, self.classifier = backbone, classifier
         self.top_k, self.refine, self.unsure = top_k, refine, unsure
-        self.search_px, self.nms_px = search_px, nms_px
+        self.search_px, self.nms_px, self.fine = search_px, nms_px, fine
         self._cls_backbone = classifier.backbone() if classifier is not None else None
         self._maps: dict[str, DistrictMap | None] = {}
 
@@ -255,6 +261,52 @@ class Locator:
             c.rank = r + 1
         return found
 
+    def covering(self, lon: float, lat: float) -> str | None:
+        """The district whose reference cells hold a whole window about (lon, lat), if any
+        (a window straddling two maps lies in neither store)."""
+        for name, st in self.stores.items():
+            if st.reference is not None and _window_inside(st, *_upper_left(st, lon, lat)):
+                return name
+        return None
+
+    def inland(self, c: Candidate, cells: int = 3) -> bool:
+        """Whether the candidate's window could move ``cells`` refinement cells any way and still
+        lie on its map: an answer on the edge of where windows fit may be the best of what the
+        map holds for a place beyond it."""
+        st = self.stores[c.district]
+        d = cells * st.reference.cell_px
+        return all(_window_inside(st, c.col + a, c.row + b) for a, b in ((-d, 0), (d, 0), (0, -d), (0, d)))
+
+    def near(self, image: np.ndarray, gsd_m: float, heading_deg: float, district: str, lon: float, lat: float,
+             radius_m: float) -> Candidate | None:
+        """A tracked query: the image at one pose (``heading_deg``, ``gsd_m``), its refinement
+        cells searched within ``radius_m`` of a predicted position in ``district``, with no
+        retrieval (one forward pass). The heading and scale left over are estimated from where
+        the query's four quadrants fit (:meth:`_DistrictSearch.turn`). None when nothing is
+        found inside the search."""
+        if not self.refine:
+            raise QueryError("tracking near a predicted position needs refinement (VGG16 stores)")
+        st = self.stores[district]
+        ds = _DistrictSearch(self, st, image, gsd_m, [Pose(float(heading_deg) % 360.0)], None)
+        # never narrower than a retrieval candidate's search: the margin (and so the confidence)
+        # needs rivals beyond the peak's own cells to mean what it means there
+        ds.search_px = max(radius_m / float(st.meta["ground_m_per_px"]), 2 * float(st.meta["stride_px"]))
+        feats = ds._features(ds._views(ds.poses), (REFINE_TAP, FINE_TAP))
+        col, row = _upper_left(st, lon, lat)
+        x, y = st.georef.window_centre(col, row, st.grid.window_px)
+        c = Candidate(district, float(x), float(y), float(lon), float(lat), col, row, ds.poses[0].heading_deg, 0.0, 1,
+                      False, retrieved_lon=float(lon), retrieved_lat=float(lat))
+        qcells = st.refine_codec.encode(feats[REFINE_TAP][0])
+        ds._refine(c, [qcells])
+        if not c.refined:
+            return None
+        pose = (c.heading_deg, c.scale)
+        ds.turn(c, qcells)
+        # a small residual leaves the fine stage's view as it is (no second forward pass)
+        small = abs((c.heading_deg - pose[0] + 180) % 360 - 180) < 2 and abs(c.scale / pose[1] - 1) < 0.02
+        ds._fine(c, feats[FINE_TAP], reuse=small)
+        return c
+
     def footprint(self, c: Candidate) -> dict:
         """The candidate's ground polygon (lon/lat)."""
         s = self.stores[c.district]
@@ -279,6 +331,24 @@ class Locator:
             if abs(t.b) < 1e-9 * abs(t.a) and abs(t.d) < 1e-9 * abs(t.e):  # a north-up image: the paper's error
                 props["upper_left_error_m"] = self.upper_left_error_m(c, query)
         return point_feature(c.lon, c.lat, props)
+
+
+def _upper_left(st: FeatureStore, lon: float, lat: float) -> tuple[float, float]:
+    """Upper-left map px (col, row) of the store's window centred on (lon, lat)."""
+    x, y = from_lonlat(st.georef.crs, lon, lat)
+    col, row = ~st.transform @ (float(x), float(y))
+    half = st.grid.window_px / 2
+    return float(col - half), float(row - half)
+
+
+def _window_inside(st: FeatureStore, col: float, row: float) -> bool:
+    """Whether the window at upper-left (col, row) lies on the store's valid reference cells."""
+    ref, n = st.reference, st.grid.window_px
+    i0, j0 = int(np.floor(row / ref.cell_px)), int(np.floor(col / ref.cell_px))
+    i1, j1 = int(np.ceil((row + n) / ref.cell_px)), int(np.ceil((col + n) / ref.cell_px))
+    if i0 < 0 or j0 < 0 or i1 > ref.shape[0] or j1 > ref.shape[1]:
+        return False
+    return float(ref.valid[i0:i1, j0:j1].mean()) >= 0.95
 
 
 def _tensor(views: np.ndarray) -> torch.Tensor:
@@ -340,14 +410,41 @@ class _DistrictSearch:
                 self._fine(best, feats[FINE_TAP])
         return cands
 
-    def _fine(self, best: Candidate, fine_maps: torch.Tensor) -> None:
+    def turn(self, best: Candidate, qcells: torch.Tensor) -> None:
+        """Heading and scale residuals of a refined candidate from its query's four quadrants:
+        each is searched close around where it should lie, and the rotation and scale that best
+        map the quadrants' expected centres onto where they fit (least squares about the
+        window's centre) correct the candidate's heading and scale."""
+        ref = self.store.reference
+        _, h, w = qcells.shape
+        h2, w2 = h // 2, w // 2
+        expected, found = [], []
+        for i0, j0 in ((0, 0), (0, w - w2), (h - h2, 0), (h - h2, w - w2)):
+            m = ref.search(qcells[:, i0:i0 + h2, j0:j0 + w2], best.col + j0 * ref.cell_px,
+                           best.row + i0 * ref.cell_px, QUADRANT_SEARCH_PX)
+            if m is None or m.border:
+                return
+            centre = np.array([j0 + w2 / 2, i0 + h2 / 2]) * ref.cell_px
+            expected.append(centre)
+            found.append(centre + [m.col - best.col - j0 * ref.cell_px, m.row - best.row - i0 * ref.cell_px])
+        p = np.array(expected) - np.mean(expected, 0)
+        q = np.array(found) - np.mean(found, 0)
+        # map px, y down: a positive angle turns the reference content clockwise from the view
+        angle = math.degrees(math.atan2(float(np.sum(p[:, 0] * q[:, 1] - p[:, 1] * q[:, 0])), float(np.sum(p * q))))
+        stretch = float(np.sum(p * q) / np.sum(p * p))
+        if abs(angle) > 15 or not 0.8 < stretch < 1.25:
+            return
+        best.heading_deg = float((best.heading_deg + TURN_SIGN * angle) % 360.0)
+        best.scale = float(best.scale * stretch)
+
+    def _fine(self, best: Candidate, fine_maps: torch.Tensor, reuse: bool = False) -> None:
         """Metres: the best candidate's position from block2 maps, within two refinement cells, read
         from the store's reference map (skipped when the map is gone or the pose was re-estimated)."""
-        ref = self.loc.reference_map(self.store)
+        ref = self.loc.reference_map(self.store) if self.loc.fine else None
         if ref is None:
             return
         pose = Pose(best.heading_deg, best.scale)
-        if pose == self.poses[best._view] or not self._fits(pose):
+        if reuse or pose == self.poses[best._view] or not self._fits(pose):
             q = fine_maps[best._view]
         else:
             q = self._features(self._views([pose]), (FINE_TAP,))[FINE_TAP][0]

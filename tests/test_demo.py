@@ -9,7 +9,7 @@ from catalog.demo import run_demo
 
 @pytest.mark.slow
 def test_demo_runs_end_to_end(tmp_path):
-    r = run_demo(tmp_path / "demo", size_px=640, log=lambda m: None)
+    r = run_demo(tmp_path / "demo", size_px=640, flight=False, log=lambda m: None)  # the flight: test_flight.py
     out = tmp_path / "demo"
     assert json.loads((out / "report.json").read_text())["stac_items_valid"] == 7
     assert (out / "report.md").read_text().startswith("# Deep Urban Signatures")
@@ -21,3 +21,4 @@ def test_demo_runs_end_to_end(tmp_path):
     assert pos["type"] == "FeatureCollection" and len(pos["features"]) == q["queries"] == 7 * 6
     assert q["refined"]["median_m"] < 10 and q["retrieval"]["mean_m"] < 100
     assert "## Where in the district?" in (out / "report.md").read_text()
+    assert "flight" not in r["stages"]

@@ -75,3 +75,41 @@ def test_naip_cross_date_retrieval(shared_data, tmp_path):
                            protocol=Protocol(rotate="known"))["results"]["all"]
     assert r["refined"]["median_m"] <= 8 and r["refined"]["recall_25m"] >= 0.6, r
     assert r["heading_error_deg"]["median"] <= 3, r
+
+
+@pytest.mark.slow
+def test_naip_flight_is_tracked(shared_data, tmp_path, run_dus):
+    """A flight at the paper's camera (333 m, 94 degrees) over the NAIP 2020 map, tracked against
+    the 2010 map, default faults: a catalog district from the two local GeoTIFFs, built with
+    windows sized on the ground."""
+    import csv
+    import json
+
+    naip = shared_data / "naip"
+    ref, qry = naip / "m_4709963_se_14_1_20100629.tif", naip / "m_4709963_se_14_1_20200831.tif"
+    cat = tmp_path / "cat"
+    assert run_dus(["catalog", "init", "-c", cat])[0] == 0
+    code, _, err = run_dus(["catalog", "add", "naip", "-c", cat, "--reference", ref, "--query", qry])
+    assert code == 0, err
+    code, _, err = run_dus(["build", "-c", cat, "--stage", "index", "-q"])
+    assert code == 0, err
+    from catalog.store import DistrictCatalog
+
+    store = DistrictCatalog.open(cat).district("naip").artefacts["store-block4_pool"]
+    assert store.provenance["parameters"]["window"] == 81  # 407 m at 5 m/px, as 500 px at zoom 17 here
+    with DistrictMap(qry) as m:  # along the query map's diagonal, 20% in from its corners
+        a, b = m.lonlat(0.2 * m.width, 0.2 * m.height), m.lonlat(0.8 * m.width, 0.8 * m.height)
+    path = tmp_path / "path.geojson"
+    path.write_text(json.dumps({"type": "LineString", "coordinates": [[float(a[0]), float(a[1])],
+                                                                      [float(b[0]), float(b[1])]]}))
+    code, _, err = run_dus(["fly", "-c", cat, "--path", path, "--frames", "40", "--out-dir", tmp_path / "f", "-q"])
+    assert code == 0, err
+    code, out, err = run_dus(["track", tmp_path / "f", "-c", cat, "--refine", "-o", tmp_path / "t.geojson", "-q"])
+    assert code == 0, err
+    summary = json.loads(out)
+    rows = list(csv.DictReader(open(tmp_path / "t.csv")))
+    start = summary["converged_at"]
+    assert start is not None and start <= 5
+    errors = [float(r["error_m"]) for r in rows[start:]]
+    # measured here: median 2.4 m, max 9.8 m (seed 0)
+    assert np.median(errors) <= 5 and max(errors) <= 50, errors

@@ -29,6 +29,9 @@ WINDOW_PX = click.IntRange(min=MIN_WINDOW_PX)
 
 def run_cli(group: click.Group, args: Sequence[str] | None = None, prog_name: str = "dus") -> int:
     """Run a click group with one-line errors: exit 2 for bad input, 130 for an interrupt."""
+    from geotiles import interrupts
+
+    interrupts.install()
     try:
         group.main(args=args, prog_name=prog_name, standalone_mode=False)
     except click.exceptions.Exit as exc:

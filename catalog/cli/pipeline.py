@@ -64,11 +64,14 @@ def catalog_show(slug, root):
 @click.option("--name", default=None, help="Display name [default: the slug].")
 @click.option("--bbox", nargs=4, type=float, default=None, metavar="WEST SOUTH EAST NORTH")
 @click.option("--geojson", type=click.Path(path_type=Path), default=None, help="RFC 7946 polygon file.")
-@click.option("--reference", "reference", required=True, help="Provider of the on-board map.")
-@click.option("--query", "query", required=True, help="Provider standing in for drone footage.")
-@click.option("--zoom", type=int, default=17, show_default=True)
+@click.option("--reference", "reference", required=True,
+              help="Provider of the on-board map, or a local GeoTIFF (copied into the catalog).")
+@click.option("--query", "query", required=True,
+              help="Provider standing in for drone footage, or a local GeoTIFF.")
+@click.option("--zoom", type=int, default=17, show_default=True, help="Zoom of the tiles (providers only).")
 def catalog_add(slug, root, name, bbox, geojson, reference, query, zoom):
-    """Add a district SLUG from a bbox or a GeoJSON polygon."""
+    """Add a district SLUG: from providers over a bbox or a GeoJSON polygon, or from local GeoTIFFs
+    (its polygon then defaults to the reference map's extent)."""
     from shapely.geometry import box, mapping
 
     from geotiles.areas import read_geojson_area
@@ -78,12 +81,20 @@ def catalog_add(slug, root, name, bbox, geojson, reference, query, zoom):
     from ..store import DistrictCatalog, check_slug
 
     check_slug(slug)
-    if (bbox is None) == (geojson is None):
+    local = [Path(p).is_file() for p in (reference, query)]
+    if any(local) and not all(local):
+        raise click.UsageError("give --reference and --query both as providers or both as GeoTIFF files")
+    if bbox is not None and geojson is not None or (bbox is None and geojson is None and not all(local)):
         raise click.UsageError("give exactly one of --bbox and --geojson")
-    geom = mapping(box(*validate_bbox(*bbox))) if bbox else mapping(read_geojson_area(geojson))
-    for p in (reference, query):
-        resolve_provider(p)
-    d = DistrictCatalog.open(root).add_district(slug, name or slug, geom, {"reference": reference, "query": query}, zoom)
+    geom = (mapping(box(*validate_bbox(*bbox))) if bbox else
+            mapping(read_geojson_area(geojson)) if geojson else None)
+    cat = DistrictCatalog.open(root)
+    if all(local):
+        d = cat.add_maps(slug, name or slug, {"reference": Path(reference), "query": Path(query)}, geom)
+    else:
+        for p in (reference, query):
+            resolve_provider(p)
+        d = cat.add_district(slug, name or slug, geom, {"reference": reference, "query": query}, zoom)
     click.echo(f"added {d.slug}: bbox {', '.join(f'{v:.5f}' for v in d.bbox)}")
 
 
@@ -109,14 +120,15 @@ def build_cmd(root, stages, districts, jobs, backbone, quiet):
 @district_size_option
 @jobs_option
 @backbone_option(default=FAST_BACKBONE, help="Classifier backbone (vgg16 is the paper's; about 2 minutes more).")
+@click.option("--no-flight", is_flag=True, help="Skip the flight across a district boundary (about 3 minutes).")
 @quiet_option
-def demo_cmd(out_dir, size_px, jobs, backbone, quiet):
+def demo_cmd(out_dir, size_px, jobs, backbone, no_flight, quiet):
     """Run the whole pipeline on the built-in synthetic city and write a report folder."""
     from geotiles.synthetic import DEMO_SIZE_PX
 
     from ..demo import run_demo
 
-    run_demo(out_dir, size_px=size_px or DEMO_SIZE_PX, jobs=jobs, quiet=quiet, backbone=backbone,
+    run_demo(out_dir, size_px=size_px or DEMO_SIZE_PX, jobs=jobs, quiet=quiet, backbone=backbone, flight=not no_flight,
              log=(lambda m: None) if quiet else (lambda m: click.echo(m, err=True)))
 
 

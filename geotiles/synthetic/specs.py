@@ -9,8 +9,13 @@ import mercantile
 from ..errors import ProviderError
 from ..tilemath import LngLatBbox, mercator_m_per_px
 
-#: The synthetic cities this project renders.
-CITIES = ("synthetic7",)
+#: The synthetic cities this project renders: ``synthetic7``, the seven districts at their real
+#: places (kilometres apart, as the paper's are); ``adjoining7``, the same seven packed edge to
+#: edge (three to a row, west to east, from the north), so flights cross district boundaries.
+CITIES = ("synthetic7", "adjoining7")
+#: Where the adjoining city's grid is centred (lon, lat) and how many districts make a row.
+ADJOINING_CENTRE = (31.30, 30.06)
+ADJOINING_COLUMNS = 3
 #: Default district edge for the built-in demo, in pixels at zoom 17.
 DEMO_SIZE_PX = 1024
 #: The smallest district edge the city renders, in pixels at zoom 17.
@@ -64,6 +69,27 @@ def city_districts(city: str = "synthetic7", size_px: int | None = DEMO_SIZE_PX)
     """The districts of ``city``: square ``size_px`` districts, or the Table 1 sizes if None."""
     if city not in CITIES:
         raise ProviderError(f"unknown synthetic city {city!r} (known: {', '.join(CITIES)})")
-    if size_px is None:
-        return list(CAIRO7)
-    return [d.resized(size_px, size_px) for d in CAIRO7]
+    specs = list(CAIRO7) if size_px is None else [d.resized(size_px, size_px) for d in CAIRO7]
+    if city == "adjoining7":
+        specs = _adjoining(specs)
+    return specs
+
+
+def _adjoining(specs: list[DistrictSpec]) -> list[DistrictSpec]:
+    """The districts packed edge to edge on a grid (columns as wide as their widest district,
+    rows as tall as their tallest), centred on :data:`ADJOINING_CENTRE`."""
+    n = ADJOINING_COLUMNS
+    rows = [specs[i:i + n] for i in range(0, len(specs), n)]
+    col_w = [max(r[j].width_px for r in rows if j < len(r)) for j in range(n)]
+    row_h = [max(d.height_px for d in r) for r in rows]
+    step = mercator_m_per_px(SPEC_ZOOM)
+    cx, cy = mercantile.xy(*ADJOINING_CENTRE)
+    left, top = cx - step * sum(col_w) / 2, cy + step * sum(row_h) / 2
+    out = []
+    for i, r in enumerate(rows):
+        for j, d in enumerate(r):
+            x = left + step * (sum(col_w[:j]) + d.width_px / 2)
+            y = top - step * (sum(row_h[:i]) + d.height_px / 2)
+            lon, lat = mercantile.lnglat(x, y)
+            out.append(replace(d, lon=lon, lat=lat))
+    return out

@@ -1,0 +1,529 @@
+"""Simulated drone flights: what a downward camera sees along a path, and what the drone knows.
+
+A flight follows a path (lon/lat vertices, RFC 7946) at a constant ground speed, taking a
+square frame every ``1 / rate`` seconds with a nadir camera of a given altitude and field of
+view (ground sampling distance ``2 h tan(fov / 2) / size``). The frame's top points along
+the path (its heading, degrees clockwise from north). Frames are rendered from district maps
+(the catalog's query role): each map paints the part of the frame it covers; ground that no
+map covers is painted as bare, featureless land.
+
+The faults of a real flight (:class:`Faults`, each seeded and on by default):
+
+* compass: a bias that wanders within +-10 degrees over minutes, plus 1 degree of noise;
+* altimeter: a bias within +-5 % of the height, plus 0.5 % of noise;
+* tilt: the camera up to 0.5 degrees off nadir (a gimbal's error), in a random direction;
+* motion blur: up to 3 px along the flight direction;
+* exposure: gain within 1 +- 0.15 and gamma within 1 +- 0.1, plus sensor noise of 2 grey levels.
+
+A flight folder holds ``frames/NNNNNN.png``, ``cameras.csv`` (what the drone knows: image,
+time, heading, altitude, field of view; the table ``dus locate --cameras`` reads),
+``poses.geojson`` (the truth: lon, lat, altitude, heading and time of each frame, and the
+district under it) and ``flight.json`` (how it was made).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import shutil
+import tempfile
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from geotiles.files import atomic_write_text
+from geotiles.geodesy import GEOD, feature_collection, from_lonlat, point_feature
+from geotiles.maps import DistrictMap
+
+from .errors import FlightError
+
+#: The paper's camera: 333 m above the ground, 94 degrees across the frame.
+PAPER_ALTITUDE_M = 333.0
+PAPER_FOV_DEG = 94.0
+#: Frame edge in pixels.
+FRAME_PX = 640
+#: The colour of ground no map covers (bare land), and how much it varies.
+BARE_RGB = (186, 170, 136)
+FLIGHT_FILE, CAMERAS_FILE, POSES_FILE, FRAMES_DIR = "flight.json", "cameras.csv", "poses.geojson", "frames"
+
+
+@dataclass(frozen=True, kw_only=True)
+class Camera:
+    """A square nadir camera: height above the ground (m), field of view across the frame
+    (degrees), frame edge (px)."""
+
+    altitude_m: float = PAPER_ALTITUDE_M
+    fov_deg: float = PAPER_FOV_DEG
+    size_px: int = FRAME_PX
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.altitude_m) and self.altitude_m > 0):
+            raise FlightError(f"altitude must be a positive number of metres, got {self.altitude_m}")
+        if not (math.isfinite(self.fov_deg) and 0 < self.fov_deg < 170):
+            raise FlightError(f"field of view must lie in (0, 170) degrees, got {self.fov_deg}")
+        if not 64 <= self.size_px <= 4096:
+            raise FlightError(f"frame size must lie in [64, 4096] px, got {self.size_px}")
+
+    def gsd_m(self, altitude_m: float | None = None) -> float:
+        """Ground metres per pixel at ``altitude_m`` (default the camera's)."""
+        h = self.altitude_m if altitude_m is None else altitude_m
+        return 2 * h * math.tan(math.radians(self.fov_deg) / 2) / self.size_px
+
+
+@dataclass(frozen=True, kw_only=True)
+class Faults:
+    """The faults of a real flight, as bounds (see the module's docstring); :meth:`none` turns
+    them all off."""
+
+    compass_bias_deg: float = 10.0
+    compass_noise_deg: float = 1.0
+    altitude_bias: float = 0.05
+    altitude_noise: float = 0.005
+    tilt_deg: float = 0.5
+    blur_px: float = 3.0
+    gain: float = 0.15
+    gamma: float = 0.1
+    noise_grey: float = 2.0
+
+    @classmethod
+    def none(cls) -> Faults:
+        return cls(**{k: 0.0 for k in asdict(cls())})
+
+
+@dataclass(frozen=True)
+class FramePose:
+    """The truth of one frame: drone position (degrees), height above the ground (m), where
+    the frame's top points (degrees clockwise from north), time (s), district under it."""
+
+    index: int
+    time_s: float
+    lon: float
+    lat: float
+    altitude_m: float
+    heading_deg: float
+    district: str | None = None
+
+    @property
+    def image(self) -> str:
+        return f"{FRAMES_DIR}/{self.index:06d}.png"
+
+
+@dataclass(frozen=True)
+class Reading:
+    """What the drone knows when it takes a frame: its compass and altimeter readings."""
+
+    image: str
+    time_s: float
+    heading_deg: float
+    altitude_m: float
+    fov_deg: float
+
+
+# -- paths ---------------------------------------------------------------------------------
+
+def check_path(coords: Sequence[Sequence[float]]) -> list[tuple[float, float]]:
+    """A path's vertices as (lon, lat) degrees; at least two distinct points."""
+    try:
+        pts = [(float(p[0]), float(p[1])) for p in coords]
+    except (TypeError, ValueError, IndexError):
+        raise FlightError("a path is a list of [lon, lat] positions") from None
+    if len(pts) < 2:
+        raise FlightError(f"a path needs at least two points, got {len(pts)}")
+    for lon, lat in pts:
+        if not (math.isfinite(lon) and math.isfinite(lat) and -180 <= lon <= 180 and -85 <= lat <= 85):
+            raise FlightError(f"path position ({lon}, {lat}) is not a lon/lat in degrees")
+    if path_length_m(pts) <= 0:
+        raise FlightError("the path has no length (all its points coincide)")
+    return pts
+
+
+def read_path(path: str | Path) -> list[tuple[float, float]]:
+    """The LineString of a GeoJSON file (a geometry, a Feature, or a FeatureCollection holding
+    exactly one LineString), as (lon, lat) vertices."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise FlightError(f"cannot read path {path}: {exc}") from exc
+    geoms = []
+    if isinstance(doc, dict) and doc.get("type") == "FeatureCollection":
+        geoms = [f.get("geometry") for f in doc.get("features") or [] if isinstance(f, dict)]
+    elif isinstance(doc, dict) and doc.get("type") == "Feature":
+        geoms = [doc.get("geometry")]
+    elif isinstance(doc, dict):
+        geoms = [doc]
+    lines = [g for g in geoms if isinstance(g, dict) and g.get("type") == "LineString"]
+    if len(lines) != 1:
+        kinds = sorted({str(g.get("type")) for g in geoms if isinstance(g, dict)}) or ["nothing"]
+        raise FlightError(f"{path}: a path must be exactly one LineString (found {', '.join(kinds)})")
+    return check_path(lines[0].get("coordinates") or [])
+
+
+def path_length_m(pts: Sequence[tuple[float, float]]) -> float:
+    """Geodesic length of a path (m)."""
+    lon, lat = np.array(pts, np.float64).T
+    return float(np.sum(GEOD.inv(lon[:-1], lat[:-1], lon[1:], lat[1:])[2]))
+
+
+def random_path(maps: dict[str, DistrictMap], rng: np.random.Generator, districts: int = 3) -> list[tuple[float, float]]:
+    """A path through up to ``districts`` random districts: a random point in the middle 60 %
+    of each map, visited in the order that keeps the path short."""
+    if not maps:
+        raise FlightError("no district maps to fly over")
+    names = sorted(maps)
+    chosen = [names[i] for i in rng.permutation(len(names))[:max(2, districts)]]
+    pts = []
+    for n in chosen:
+        m = maps[n]
+        col, row = rng.uniform(0.2, 0.8) * m.width, rng.uniform(0.2, 0.8) * m.height
+        lon, lat = m.lonlat(col, row)
+        pts.append((float(lon), float(lat)))
+    if len(pts) == 1:
+        m = maps[chosen[0]]
+        lon, lat = m.lonlat(0.8 * m.width, 0.8 * m.height)
+        pts.append((float(lon), float(lat)))
+    order = [0]
+    while len(order) < len(pts):
+        last = pts[order[-1]]
+        rest = [i for i in range(len(pts)) if i not in order]
+        order.append(min(rest, key=lambda i: GEOD.inv(*last, *pts[i])[2]))
+    return check_path([pts[i] for i in order])
+
+
+def sample_path(pts: Sequence[tuple[float, float]], distances_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Positions (lon, lat) and headings (degrees) at distances along the path (m, clipped to
+    its length); the heading is the azimuth of the segment under each position."""
+    lon, lat = np.array(pts, np.float64).T
+    az, _, seg = GEOD.inv(lon[:-1], lat[:-1], lon[1:], lat[1:])
+    ends = np.concatenate([[0.0], np.cumsum(seg)])
+    d = np.clip(np.asarray(distances_m, np.float64), 0, ends[-1])
+    k = np.clip(np.searchsorted(ends, d, side="right") - 1, 0, len(seg) - 1)
+    k = np.where(seg[k] > 0, k, np.maximum(k - 1, 0))
+    plon, plat, _ = GEOD.fwd(lon[k], lat[k], az[k], d - ends[k])
+    # the azimuth changes along a geodesic: take it from each position to its segment's end
+    head = np.asarray(GEOD.inv(plon, plat, lon[k + 1], lat[k + 1])[0])
+    at_end = (ends[k + 1] - d) < 1e-6
+    head = np.where(at_end, np.asarray(GEOD.inv(lon[k], lat[k], lon[k + 1], lat[k + 1])[1]) + 180.0, head)
+    return np.asarray(plon), np.asarray(plat), np.asarray(head) % 360.0
+
+
+# -- the plan --------------------------------------------------------------------------------
+
+@dataclass(frozen=True, kw_only=True)
+class FlightPlan:
+    """A flight: its path (lon, lat), frame count, ground speed (m/s; default: the frames spread
+    over the whole path), frame rate (Hz), camera, faults and seed."""
+
+    path: tuple[tuple[float, float], ...]
+    frames: int
+    speed_mps: float | None = None
+    rate_hz: float = 1.0
+    camera: Camera = field(default_factory=Camera)
+    faults: Faults = field(default_factory=Faults)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "path", tuple(check_path(self.path)))
+        if not 2 <= self.frames <= 100_000:
+            raise FlightError(f"a flight needs 2 to 100000 frames, got {self.frames}")
+        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
+            raise FlightError(f"frame rate must be a positive number of Hz, got {self.rate_hz}")
+        if self.speed_mps is not None and not (math.isfinite(self.speed_mps) and self.speed_mps > 0):
+            raise FlightError(f"speed must be a positive number of m/s, got {self.speed_mps}")
+
+    @property
+    def speed(self) -> float:
+        """Ground speed (m/s)."""
+        if self.speed_mps is not None:
+            return self.speed_mps
+        return path_length_m(self.path) * self.rate_hz / (self.frames - 1)
+
+    def poses(self) -> list[FramePose]:
+        """The true pose of every frame (frames past the path's end are not flown)."""
+        t = np.arange(self.frames) / self.rate_hz
+        d = self.speed * t
+        keep = d <= path_length_m(self.path) + 1e-6
+        lon, lat, head = sample_path(self.path, d[keep])
+        return [FramePose(i, float(t[i]), float(lon[i]), float(lat[i]), self.camera.altitude_m, float(head[i]))
+                for i in range(int(keep.sum()))]
+
+    def readings(self, poses: list[FramePose]) -> list[Reading]:
+        """The compass and altimeter readings of each frame (seeded faults)."""
+        f, rng = self.faults, np.random.default_rng([self.seed, 1])
+        t = np.array([p.time_s for p in poses])
+        bias = _wander(rng, t, f.compass_bias_deg)
+        heading = [p.heading_deg + b + rng.normal(0, f.compass_noise_deg) if f.compass_noise_deg else p.heading_deg + b
+                   for p, b in zip(poses, bias)]
+        alt_bias = _wander(rng, t, f.altitude_bias)
+        alt = [p.altitude_m * (1 + b + (rng.normal(0, f.altitude_noise) if f.altitude_noise else 0.0))
+               for p, b in zip(poses, alt_bias)]
+        return [Reading(p.image, p.time_s, float(h % 360.0), float(a), self.camera.fov_deg)
+                for p, h, a in zip(poses, heading, alt)]
+
+
+def _wander(rng: np.random.Generator, t: np.ndarray, bound: float) -> np.ndarray:
+    """A bias that wanders within +-``bound``: a constant plus a slow sine (period 1-5 minutes)."""
+    if not bound:
+        return np.zeros_like(t)
+    amp = rng.uniform(0, 0.3 * bound)
+    const = rng.uniform(-(bound - amp), bound - amp)
+    period, phase = rng.uniform(60, 300), rng.uniform(0, 2 * math.pi)
+    return const + amp * np.sin(2 * math.pi * t / period + phase)
+
+
+# -- rendering -----------------------------------------------------------------------------
+
+class FrameRenderer:
+    """Renders frames of a camera from district maps (the query role's), by district name."""
+
+    def __init__(self, maps: dict[str, DistrictMap], camera: Camera) -> None:
+        if not maps:
+            raise FlightError("no district maps to render frames from")
+        self.maps, self.camera = maps, camera
+
+    def district_at(self, lon: float, lat: float) -> str | None:
+        """The district whose map covers (lon, lat) with valid pixels, if any."""
+        for name, m in self.maps.items():
+            x, y = from_lonlat(m.crs, lon, lat)
+            col, row = ~m.transform @ (float(x), float(y))
+            if 0 <= col < m.width and 0 <= row < m.height:
+                from rasterio.windows import Window
+
+                _, valid = m.read(Window(int(col), int(row), 1, 1), (1, 1))
+                if valid[0, 0]:
+                    return name
+        return None
+
+    def render(self, pose: FramePose, faults: Faults, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+        """The frame (size, size, 3) uint8 at ``pose``, and the share of it the maps cover."""
+        s = self.camera.size_px
+        g = self.camera.gsd_m(pose.altitude_m)
+        tilt, tilt_dir = math.radians(rng.uniform(0, faults.tilt_deg)), rng.uniform(0, 2 * math.pi)
+        # frame px -> ground metres east/north of the drone: the frame's top points to the heading;
+        # a tilted camera looks off nadir and sees the ground in slight perspective
+        h = math.radians(pose.heading_deg)
+        c = (s - 1) / 2
+        f_px = (s / 2) / math.tan(math.radians(self.camera.fov_deg) / 2)
+        p = math.tan(tilt) / f_px
+        persp = (np.array([[1, 0, 0], [0, 1, 0], [p * math.cos(tilt_dir), p * math.sin(tilt_dir), 1]])
+                 @ np.array([[1, 0, -c], [0, 1, -c], [0, 0, 1]]))  # centred frame px, in perspective
+        look = pose.altitude_m * math.tan(tilt)
+        ground = np.array([[g * math.cos(h), -g * math.sin(h), look * math.sin(tilt_dir + h)],
+                           [-g * math.sin(h), -g * math.cos(h), look * math.cos(tilt_dir + h)],
+                           [0, 0, 1]]) @ persp  # (u, v, 1) -> (east, north, 1), projective
+        out = np.zeros((s, s, 3), np.float32)
+        covered = np.zeros((s, s), bool)
+        for m in self.maps.values():
+            part = self._paint(m, pose, ground, s)
+            if part is None:
+                continue
+            rgb, valid = part
+            new = valid & ~covered
+            out[new] = rgb[new]
+            covered |= new
+        if not covered.all():
+            out[~covered] = _bare(rng, s)[~covered]
+        return _expose(out, pose, faults, rng), float(covered.mean())
+
+    def _paint(self, m: DistrictMap, pose: FramePose, ground: np.ndarray, s: int):
+        from rasterio.windows import Window
+
+        x0, y0 = (float(v) for v in from_lonlat(m.crs, pose.lon, pose.lat))
+        k = abs(m.transform.a) / m.gsd_m  # map units per ground metre (the map's scale factor here)
+        to_px = np.array(list(~m.transform)[:6] + [0, 0, 1], np.float64).reshape(3, 3)
+        frame_to_map = to_px @ np.array([[k, 0, x0], [0, k, y0], [0, 0, 1]]) @ ground
+        corners = np.array([[0, 0, 1], [s, 0, 1], [0, s, 1], [s, s, 1]], np.float64) @ frame_to_map.T
+        corners = corners[:, :2] / corners[:, 2:]
+        (c0, r0), (c1, r1) = corners.min(0) - 2, corners.max(0) + 2
+        if c1 < 0 or r1 < 0 or c0 > m.width or r0 > m.height:
+            return None
+        c0, r0, c1, r1 = max(c0, 0), max(r0, 0), min(c1, m.width), min(r1, m.height)
+        if c1 - c0 < 1 or r1 - r0 < 1:
+            return None
+        # read the map at about the frame's resolution (area-averaged when it is finer)
+        zoom = max(1.0, self.camera.gsd_m(pose.altitude_m) / m.gsd_m)
+        shape = (max(1, round((r1 - r0) / zoom)), max(1, round((c1 - c0) / zoom)))
+        rgb, valid = m.read(Window(c0, r0, c1 - c0, r1 - r0), shape)
+        to_region = np.array([[shape[1] / (c1 - c0), 0, -c0 * shape[1] / (c1 - c0)],
+                              [0, shape[0] / (r1 - r0), -r0 * shape[0] / (r1 - r0)], [0, 0, 1]])
+        # continuous region coordinates to cv2's, whose pixel centres lie on whole numbers
+        hmat = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1]]) @ to_region @ frame_to_map
+        img = cv2.warpPerspective(np.ascontiguousarray(rgb.transpose(1, 2, 0)), hmat, (s, s),
+                                  flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT)
+        ok = cv2.warpPerspective(valid.astype(np.uint8), hmat, (s, s),
+                                 flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT)
+        return img.astype(np.float32), ok.astype(bool)
+
+
+def _bare(rng: np.random.Generator, s: int) -> np.ndarray:
+    """Bare, featureless land: a sand colour with soft blotches and grain."""
+    low = cv2.resize(rng.normal(0, 1, (6, 6)).astype(np.float32), (s, s), interpolation=cv2.INTER_CUBIC)
+    grain = rng.normal(0, 1, (s, s)).astype(np.float32)
+    shade = 10 * low + 3 * grain
+    return np.clip(np.array(BARE_RGB, np.float32)[None, None] + shade[..., None], 0, 255)
+
+
+def _expose(img: np.ndarray, pose: FramePose, faults: Faults, rng: np.random.Generator) -> np.ndarray:
+    """Exposure, motion blur along the flight direction (the frame's vertical) and sensor noise."""
+    gain = 1 + rng.uniform(-faults.gain, faults.gain)
+    gamma = 1 + rng.uniform(-faults.gamma, faults.gamma)
+    img = 255 * np.clip(img * gain / 255, 0, 1) ** gamma
+    n = rng.uniform(0, faults.blur_px)
+    if n >= 1:
+        k = int(math.ceil(n)) | 1
+        kernel = np.zeros((k, k), np.float32)
+        kernel[:, k // 2] = 1.0 / k
+        img = cv2.filter2D(img, -1, kernel, borderType=cv2.BORDER_REFLECT)
+    if faults.noise_grey:
+        img = img + rng.normal(0, faults.noise_grey, img.shape).astype(np.float32)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+# -- flight folders ---------------------------------------------------------------------------
+
+@dataclass
+class FlightSummary:
+    """What :func:`fly` wrote."""
+
+    path: Path
+    frames: int
+    covered: int  # frames mostly over a district map
+    length_m: float
+    seconds: float
+    districts: list[str]
+
+    def line(self) -> str:
+        return (f"{self.frames} frames ({self.covered} over the maps) along {self.length_m:.0f} m, "
+                f"{self.seconds:.0f} s of flight over {', '.join(self.districts) or 'no district'} -> {self.path}")
+
+
+def fly(plan: FlightPlan, maps: dict[str, DistrictMap], out_dir: str | Path, *, overwrite: bool = False,
+        progress: Callable[[str, int, int], None] | None = None) -> FlightSummary:
+    """Render a flight into ``out_dir`` (see the module's docstring for its files).
+
+    The folder is written beside itself under a temporary name and renamed when complete;
+    an existing folder is replaced only with ``overwrite``, and only if it is a flight folder.
+    """
+    out = Path(out_dir)
+    if out.exists():
+        if not overwrite:
+            raise FlightError(f"{out} exists (use --overwrite to replace a flight folder)")
+        if not out.is_dir() or (any(out.iterdir()) and not (out / FLIGHT_FILE).is_file()):
+            raise FlightError(f"{out} is not a flight folder: refusing to replace it")
+    if not out.parent.is_dir():
+        raise FlightError(f"parent folder does not exist: {out.parent}")
+    renderer = FrameRenderer(maps, plan.camera)
+    poses = plan.poses()
+    readings = plan.readings(poses)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        (tmp / FRAMES_DIR).mkdir()
+        truth, covered = [], 0
+        for i, pose in enumerate(poses):
+            rng = np.random.default_rng([plan.seed, 2, pose.index])
+            img, share = renderer.render(pose, plan.faults, rng)
+            covered += share >= 0.5
+            pose = FramePose(pose.index, pose.time_s, pose.lon, pose.lat, pose.altitude_m, pose.heading_deg,
+                             renderer.district_at(pose.lon, pose.lat))
+            truth.append(pose)
+            ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            (tmp / pose.image).write_bytes(png.tobytes())
+            if progress:
+                progress("frames", i + 1, len(poses))
+        _write_cameras(tmp / CAMERAS_FILE, readings)
+        _write_poses(tmp / POSES_FILE, truth, plan)
+        doc = {"path": [list(p) for p in plan.path], "frames": len(poses), "speed_mps": plan.speed,
+               "rate_hz": plan.rate_hz, "camera": asdict(plan.camera), "faults": asdict(plan.faults),
+               "seed": plan.seed, "length_m": path_length_m(plan.path)}
+        atomic_write_text(tmp / FLIGHT_FILE, json.dumps(doc, indent=2) + "\n")
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    names = sorted({p.district for p in truth if p.district})
+    return FlightSummary(out, len(poses), int(covered), min(plan.speed * poses[-1].time_s, path_length_m(plan.path)),
+                         poses[-1].time_s, names)
+
+
+def _write_cameras(path: Path, readings: list[Reading]) -> None:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["image", "time", "heading", "altitude", "fov"])
+    for r in readings:
+        w.writerow([r.image, f"{r.time_s:.3f}", f"{r.heading_deg:.3f}", f"{r.altitude_m:.3f}", f"{r.fov_deg:.3f}"])
+    atomic_write_text(path, buf.getvalue())
+
+
+def _write_poses(path: Path, poses: list[FramePose], plan: FlightPlan) -> None:
+    feats = [{"type": "Feature", "geometry": {"type": "LineString", "coordinates": [list(p) for p in plan.path]},
+              "properties": {"role": "path"}}]
+    feats += [point_feature(p.lon, p.lat, {"frame": p.index, "image": p.image, "time_s": p.time_s,
+                                           "altitude_m": p.altitude_m, "heading_deg": p.heading_deg,
+                                           "district": p.district}) for p in poses]
+    atomic_write_text(path, json.dumps(feature_collection(feats)) + "\n")
+
+
+@dataclass(frozen=True)
+class Flight:
+    """A flight folder opened for tracking: its frames in order with the drone's readings,
+    and the truth when ``poses.geojson`` is beside them."""
+
+    root: Path
+    readings: list[Reading]
+    truth: list[FramePose] | None
+
+    def image_path(self, k: int) -> Path:
+        return self.root / self.readings[k].image
+
+
+def read_flight(root: str | Path) -> Flight:
+    """Open a flight folder: ``cameras.csv`` (image, time, heading, altitude, fov; heading may
+    be empty when unknown) and, if present, ``poses.geojson``."""
+    root = Path(root)
+    table = root / CAMERAS_FILE
+    if not root.is_dir():
+        raise FlightError(f"no flight folder at {root}")
+    if not table.is_file():
+        raise FlightError(f"{root} holds no {CAMERAS_FILE} (make a flight with: dus fly ... -o {root})")
+    try:
+        with open(table, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise FlightError(f"cannot read {table}: {exc}") from exc
+    if not rows:
+        raise FlightError(f"{root} holds no frames ({CAMERAS_FILE} is empty)")
+    readings = []
+    for n, row in enumerate(rows, start=2):
+        try:
+            image = (row.get("image") or "").strip()
+            t, alt, fov = float(row["time"]), float(row["altitude"]), float(row["fov"])
+            head = float(row["heading"]) if (row.get("heading") or "").strip() else math.nan
+        except (KeyError, TypeError, ValueError):
+            raise FlightError(f"{table} line {n}: needs image, time, altitude and fov numbers") from None
+        if not image or not (root / image).is_file():
+            raise FlightError(f"{table} line {n}: no frame {image!r} in {root}")
+        if not (math.isfinite(t) and math.isfinite(alt) and alt > 0 and math.isfinite(fov) and 0 < fov < 180):
+            raise FlightError(f"{table} line {n}: time, altitude > 0 and fov in (0, 180) must be finite numbers")
+        readings.append(Reading(image, t, head, alt, fov))
+    if any(b.time_s <= a.time_s for a, b in zip(readings, readings[1:])):
+        raise FlightError(f"{table}: frame times must increase")
+    truth = None
+    poses = root / POSES_FILE
+    if poses.is_file():
+        doc = json.loads(poses.read_text())
+        by_image = {}
+        for f in doc.get("features", []):
+            p = f.get("properties") or {}
+            if f.get("geometry", {}).get("type") == "Point" and "image" in p:
+                lon, lat = f["geometry"]["coordinates"][:2]
+                by_image[p["image"]] = FramePose(int(p["frame"]), float(p["time_s"]), float(lon), float(lat),
+                                                 float(p["altitude_m"]), float(p["heading_deg"]), p.get("district"))
+        if all(r.image in by_image for r in readings):
+            truth = [by_image[r.image] for r in readings]
+    return Flight(root, readings, truth)

@@ -1,0 +1,165 @@
+"""A tracked flight's files: the track as GeoJSON, a CSV per frame, an error plot and a map.
+
+``TRACK.geojson`` holds the estimated track as a LineString (frames the filter held) and
+one Point per frame with its figures (``error_m`` when the truth is known);
+``TRACK.csv`` the same per frame; ``TRACK-errors.png`` the error (and confidence) over
+time, single-frame answers beside the fused ones; ``TRACK-map.png`` the true and estimated
+tracks over the reference maps, with each district's outline; ``TRACK-summary.json`` the
+figures (:class:`localize.track.TrackSummary`).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+
+from geotiles.files import atomic_output, atomic_write_text
+from geotiles.geodesy import feature_collection, from_lonlat, point_feature
+from geotiles.maps import DistrictMap
+
+from .track import FrameTrack, TrackSummary
+
+
+def track_geojson(frames: list[FrameTrack]) -> dict:
+    """The track (LineString of the filter's positions) and one Point per frame (RFC 7946)."""
+    line = [[f.lon, f.lat] for f in frames if f.lon is not None]
+    feats = []
+    if len(line) >= 2:
+        feats.append({"type": "Feature", "geometry": {"type": "LineString", "coordinates": line},
+                      "properties": {"role": "track", "frames": len(line)}})
+    for f in frames:
+        lon, lat = (f.lon, f.lat) if f.lon is not None else (f.answer_lon, f.answer_lat)
+        if lon is None:
+            feats.append({"type": "Feature", "geometry": None, "properties": f.to_dict()})
+        else:
+            feats.append(point_feature(lon, lat, f.to_dict()))
+    return feature_collection(feats)
+
+
+def track_csv(frames: list[FrameTrack]) -> str:
+    names = [x.name for x in fields(FrameTrack)]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(names)
+    for f in frames:
+        w.writerow(["" if getattr(f, n) is None else (f"{getattr(f, n):.7g}" if isinstance(getattr(f, n), float)
+                                                         else getattr(f, n)) for n in names])
+    return buf.getvalue()
+
+
+def plot_errors(frames: list[FrameTrack], path: Path, title: str) -> None:
+    """Error over time (fused and single-frame) and confidence, as PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.array([f.time_s for f in frames])
+    fig, ax = plt.subplots(figsize=(9, 4), dpi=110)
+    e = np.array([np.nan if f.error_m is None else f.error_m for f in frames])
+    s = np.array([np.nan if f.single_error_m is None else f.single_error_m for f in frames])
+    if np.isfinite(s).any():
+        ax.plot(t, s, ".", color="0.6", ms=4, label="single frame")
+    ax.plot(t, e, "-", color="tab:blue", lw=1.5, label="track")
+    fixes = np.array([f.fix for f in frames])
+    if fixes.any():
+        ax.plot(t[fixes], e[fixes], "o", color="tab:blue", ms=2.5, label="fix")
+    ax.set_yscale("symlog", linthresh=10)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("error (m, geodesic)")
+    ax.grid(alpha=0.3)
+    ax2 = ax.twinx()
+    c = np.array([np.nan if f.confidence is None else f.confidence for f in frames])
+    ax2.plot(t, c, "-", color="tab:orange", lw=0.8, alpha=0.6, label="confidence")
+    ax2.set_ylim(0, 1.05)
+    ax2.set_ylabel("confidence")
+    lines = ax.get_legend_handles_labels()
+    more = ax2.get_legend_handles_labels()
+    ax.legend(lines[0] + more[0], lines[1] + more[1], loc="upper right", fontsize=8)
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def plot_map(frames: list[FrameTrack], maps: dict[str, str | Path], path: Path, title: str,
+             max_px: int = 400) -> None:
+    """The true and estimated tracks over the reference maps (Web Mercator metres), with
+    each district's outline and name."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    boxes = []
+    for p in maps.values():
+        with DistrictMap(p) as m:
+            ring = np.array(m.outline()["coordinates"][0])
+        boxes.append(np.array(from_lonlat("EPSG:3857", ring[:, 0], ring[:, 1])))
+    lo = np.min([b.min(1) for b in boxes], 0)
+    hi = np.max([b.max(1) for b in boxes], 0)
+    aspect = float(np.clip((hi[1] - lo[1]) / max(hi[0] - lo[0], 1e-9), 0.25, 4))
+    fig, ax = plt.subplots(figsize=(9, 9 * aspect + 1.2) if aspect < 1 else (9 / aspect + 1.2, 9), dpi=110)
+    for name, p in sorted(maps.items()):
+        with DistrictMap(p) as m:
+            thumb = m.thumbnail(max_px)
+            ring = np.array(m.outline()["coordinates"][0])
+        x, y = from_lonlat("EPSG:3857", ring[:, 0], ring[:, 1])
+        ax.imshow(thumb, extent=(x.min(), x.max(), y.min(), y.max()), zorder=0)
+        ax.plot(x, y, "-", color="white", lw=1.0, zorder=1)
+        ax.text(x.mean(), y.max(), name, color="white", fontsize=8, ha="center", va="top", zorder=4,
+                bbox={"facecolor": "black", "alpha": 0.4, "pad": 1, "lw": 0})
+    truth = [(f.true_lon, f.true_lat) for f in frames if f.true_lon is not None]
+    if truth:
+        x, y = from_lonlat("EPSG:3857", *np.array(truth).T)
+        ax.plot(x, y, "-", color="lime", lw=2, label="true", zorder=2)
+    est = [(f.lon, f.lat) for f in frames if f.lon is not None]
+    if est:
+        x, y = from_lonlat("EPSG:3857", *np.array(est).T)
+        ax.plot(x, y, ".", color="red", ms=3, label="estimated", zorder=3)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m, EPSG:3857)")
+    ax.set_ylabel("y (m, EPSG:3857)")
+    ax.legend(loc="lower right", fontsize=8)
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def _save(fig, path: Path) -> None:
+    with atomic_output(path, ".png") as tmp:
+        fig.savefig(tmp, format="png")
+
+
+def write_track(frames: list[FrameTrack], summary: TrackSummary, output: str | Path,
+                maps: dict[str, str | Path]) -> list[Path]:
+    """Write the track's files beside ``output`` (a ``.geojson`` path); returns their paths."""
+    out = Path(output)
+    stem = out.with_suffix("")
+    paths = [out, stem.with_suffix(".csv"), Path(f"{stem}-errors.png"), Path(f"{stem}-map.png"),
+             Path(f"{stem}-summary.json")]
+    atomic_write_text(paths[0], json.dumps(_finite(track_geojson(frames)), allow_nan=False) + "\n")
+    atomic_write_text(paths[1], track_csv(frames))
+    e = summary.error_m
+    title = (f"{summary.frames} frames, district accuracy {summary.district_accuracy:.1%}, median "
+             f"{e['median']:.1f} m" if e and summary.district_accuracy is not None else f"{summary.frames} frames")
+    plot_errors(frames, paths[2], title)
+    plot_map(frames, maps, paths[3], title)
+    atomic_write_text(paths[4], json.dumps(_finite(summary.to_dict()), indent=2, allow_nan=False) + "\n")
+    return paths
+
+
+def _finite(v):
+    if isinstance(v, float):
+        return v if np.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_finite(x) for x in v]
+    return v

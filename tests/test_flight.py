@@ -1,0 +1,182 @@
+"""Flights: rendering frames along a path, and tracking them across a district boundary."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+import rasterio
+from rasterio.windows import Window
+
+from conftest import leftovers, make_map
+from geotiles.maps import DistrictMap
+from localize.errors import FlightError
+from localize.flight import Camera, Faults, FlightPlan, FramePose, FrameRenderer, fly, read_flight, read_path
+
+
+def _line(tmp_path, coords, name="path.geojson"):
+    p = tmp_path / name
+    p.write_text(json.dumps({"type": "Feature", "properties": {},
+                             "geometry": {"type": "LineString", "coordinates": coords}}))
+    return p
+
+
+def test_bad_paths_are_refused(tmp_path):
+    (tmp_path / "point.geojson").write_text(json.dumps({"type": "Point", "coordinates": [31.3, 30.0]}))
+    with pytest.raises(FlightError, match="LineString"):
+        read_path(tmp_path / "point.geojson")
+    with pytest.raises(FlightError, match="two points"):
+        read_path(_line(tmp_path, [[31.3, 30.0]]))
+    with pytest.raises(FlightError, match="no length"):
+        read_path(_line(tmp_path, [[31.3, 30.0], [31.3, 30.0]]))
+    with pytest.raises(FlightError, match="lon/lat"):
+        read_path(_line(tmp_path, [[31.3, 30.0], [500.0, 30.0]]))
+    with pytest.raises(FlightError, match="altitude"):
+        Camera(altitude_m=0)
+    (tmp_path / "bad.geojson").write_text("{not json")
+    with pytest.raises(FlightError, match="cannot read"):
+        read_path(tmp_path / "bad.geojson")
+
+
+def test_frames_show_the_map_at_the_pose(tmp_path):
+    """With no faults, a frame is the map around the pose, turned so its top points to the heading."""
+    path = make_map(tmp_path / "m.tif", 1400, 1400, seed=3)
+    with DistrictMap(path) as m:
+        cam = Camera(altitude_m=100, fov_deg=60, size_px=256)  # 0.45 m/px: finer than the map's 1.03
+        r = FrameRenderer({"m": m}, cam)
+        col, row = 700.0, 650.0
+        lon, lat = (float(v) for v in m.lonlat(col, row))
+        north, _ = r.render(FramePose(0, 0, lon, lat, 100.0, 0.0), Faults.none(), np.random.default_rng(0))
+        east, cover = r.render(FramePose(0, 0, lon, lat, 100.0, 90.0), Faults.none(), np.random.default_rng(0))
+        assert cover == 1.0
+        # the map around the pose, read at the frame's scale
+        side = 256 * cam.gsd_m() / m.gsd_m
+        rgb, _ = m.read(Window(col - side / 2, row - side / 2, side, side), (256, 256))
+        want = rgb.transpose(1, 2, 0).astype(np.float32)
+
+    def shift(a, b):
+        """Where ``a`` lies against ``b`` (px) and how alike they are, by phase correlation."""
+        ga = cv2.cvtColor(np.ascontiguousarray(a).astype(np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float64)
+        gb = cv2.cvtColor(np.ascontiguousarray(b).astype(np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float64)
+        (dx, dy), response = cv2.phaseCorrelate(ga, gb)
+        return math.hypot(dx, dy), response
+
+    d, response = shift(north, want)
+    assert d < 1.0 and response > 0.2
+    # heading 90: the frame's top points east, so turned a quarter clockwise it is north-up again
+    d, response = shift(np.rot90(east, -1), want)
+    assert d < 1.0 and response > 0.2
+    assert shift(east, want)[1] < 0.1
+
+
+def test_fly_writes_a_flight_folder(tmp_path):
+    a = make_map(tmp_path / "a.tif", 900, 900, seed=1)
+    with DistrictMap(a) as m:
+        w, n = (float(v) for v in m.lonlat(150, 450))
+        e, s = (float(v) for v in m.lonlat(750, 450))
+        maps = {"a": m}
+        plan = FlightPlan(path=((w, n), (e, s)), frames=6, camera=Camera(altitude_m=150, fov_deg=60, size_px=128))
+        out = tmp_path / "flight"
+        summary = fly(plan, maps, out)
+        assert summary.frames == 6 and summary.districts == ["a"]
+        with pytest.raises(FlightError, match="exists"):
+            fly(plan, maps, out)
+        (tmp_path / "mine").mkdir()
+        (tmp_path / "mine" / "notes.txt").write_text("keep")
+        with pytest.raises(FlightError, match="not a flight folder"):
+            fly(plan, maps, tmp_path / "mine", overwrite=True)
+        assert (tmp_path / "mine" / "notes.txt").read_text() == "keep"
+    assert leftovers(tmp_path) == []
+    f = read_flight(out)
+    assert len(f.readings) == 6 and f.truth is not None
+    assert all(p.district == "a" for p in f.truth)
+    # compass and altimeter readings are off, by seeded faults of the documented size
+    err = [abs((r.heading_deg - p.heading_deg + 180) % 360 - 180) for r, p in zip(f.readings, f.truth)]
+    assert 0 < max(err) <= 10 + 4 * 1.0
+    assert all(abs(r.altitude_m / p.altitude_m - 1) <= 0.05 + 0.03 for r, p in zip(f.readings, f.truth))
+    # the camera table is the one dus locate reads
+    from localize.queries import read_camera_table
+
+    table = read_camera_table(out / "cameras.csv")
+    assert len(table) == 6 and all(c.fov_deg == 60 for c in table.values())
+    with rasterio.open(out / f.readings[0].image) as ds:
+        assert ds.width == 128 and ds.count == 3
+
+
+def test_cli_flight_errors(tmp_path, run_dus):
+    from catalog.store import DistrictCatalog
+
+    DistrictCatalog.init(tmp_path / "c")
+    code, _, err = run_dus(["fly", "-c", tmp_path / "c", "--random", "--frames", "5", "--out-dir", tmp_path / "f"])
+    assert code == 2 and "no query maps" in err and len(err.splitlines()) == 1
+    code, _, err = run_dus(["fly", "-c", tmp_path / "c", "--frames", "5", "--out-dir", tmp_path / "f"])
+    assert code == 2 and "--path" in err
+    (tmp_path / "empty").mkdir()
+    code, _, err = run_dus(["track", tmp_path / "empty", "-c", tmp_path / "c", "-o", tmp_path / "t.geojson"])
+    assert code == 2 and "cameras.csv" in err and len(err.splitlines()) == 1
+    (tmp_path / "empty" / "cameras.csv").write_text("image,time,heading,altitude,fov\n")
+    code, _, err = run_dus(["track", tmp_path / "empty", "-c", tmp_path / "c", "-o", tmp_path / "t.geojson"])
+    assert code == 2 and "no frames" in err
+
+
+@pytest.fixture(scope="module")
+def demo_flight(tmp_path_factory):
+    """The demo's flight stage: two adjoining 1024 px synthetic districts (west and east) built
+    to the index stage, a 36-frame flight from 240 m west of the first's middle to 100 m east of
+    the second's, tracked."""
+    from catalog.demo import flight_stage
+
+    out = tmp_path_factory.mktemp("demo-flight")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("DUS_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
+        result = flight_stage(out, single_every=0, log=lambda m: None)
+    return out, result
+
+
+def test_flight_across_a_boundary_is_tracked(demo_flight):
+    """The filter converges, stays within 50 m, and switches district within a few frames of
+    the boundary."""
+    from catalog.demo import _flight_md
+
+    out, r = demo_flight
+    rows = list(csv.DictReader(open(out / "track.csv")))
+    assert len(rows) == r["frames"] == 36 and r["districts"] == ["nasr-city", "sheikh-zayed"]
+    assert (out / "track-map.png").stat().st_size > 10_000 and (out / "track-errors.png").is_file()
+    start = r["converged_at"]
+    assert start is not None and start <= 2
+    err_m = [float(x["error_m"]) for x in rows[start:]]
+    assert max(err_m) <= 50 and np.median(err_m) <= 8, err_m
+    truth = [x["true_district"] for x in rows]
+    est = [x["district"] for x in rows]
+    switch = truth.index("nasr-city")
+    assert est[switch + 3:] == truth[switch + 3:]
+    assert set(est[start:switch - 3]) == {"sheikh-zayed"}
+    doc = json.loads((out / "track.geojson").read_text())
+    line = [f for f in doc["features"] if f["geometry"] and f["geometry"]["type"] == "LineString"]
+    assert len(line) == 1 and len(line[0]["geometry"]["coordinates"]) == r["tracked"]
+    assert "| tracked |" in _flight_md(r)
+
+
+def test_featureless_frames_do_not_derail_the_track(demo_flight, tmp_path, run_dus):
+    """Three frames over featureless ground (water, glare) in the first district: no fix from
+    them, and fixes again right after; tracked with the CLI."""
+    import shutil
+
+    out, _ = demo_flight
+    flight = tmp_path / "flight"
+    shutil.copytree(out / "flight", flight)
+    for k in (4, 5, 6):
+        cv2.imwrite(str(flight / "frames" / f"{k:06d}.png"), np.full((640, 640, 3), (60, 90, 120), np.uint8))
+    track = tmp_path / "track.geojson"
+    code, res, err = run_dus(["track", flight, "-c", out / "flight-catalog", "-o", track, "-q"])
+    assert code == 0, err
+    summary = json.loads(res)
+    rows = list(csv.DictReader(open(tmp_path / "track.csv")))
+    assert not any(x["fix"] == "True" for x in rows[4:7])
+    assert any(x["fix"] == "True" for x in rows[7:12])
+    err_m = [float(x["error_m"]) for x in rows[summary["converged_at"]:]]
+    assert max(err_m) <= 50, err_m
