@@ -45,6 +45,8 @@ SCORE_WEIGHT = 0.1
 MARGIN_SCALE = 0.02
 #: Map px each quadrant is searched around (a 5 degree turn moves a quadrant 11 px in a 500 px window).
 QUADRANT_SEARCH_PX = 24.0
+#: The most a quadrant fit may miss its quadrants by (map px, RMS) for its turn to count.
+TURN_FIT_PX = 3.0
 #: How a quadrant fit's turn (clockwise, map px) corrects the assumed heading.
 TURN_SIGN = 1.0
 #: Forward passes at once (bounds memory when many poses are tried).
@@ -432,7 +434,10 @@ class _DistrictSearch:
         # map px, y down: a positive angle turns the reference content clockwise from the view
         angle = math.degrees(math.atan2(float(np.sum(p[:, 0] * q[:, 1] - p[:, 1] * q[:, 0])), float(np.sum(p * q))))
         stretch = float(np.sum(p * q) / np.sum(p * p))
-        if abs(angle) > 15 or not 0.8 < stretch < 1.25:
+        a = math.radians(angle)
+        fit = stretch * p @ np.array([[math.cos(a), math.sin(a)], [-math.sin(a), math.cos(a)]])
+        # four quadrants that disagree with one turn and scale (a poor or partial match) say nothing
+        if abs(angle) > 15 or not 0.8 < stretch < 1.25 or np.sqrt(np.mean((q - fit) ** 2)) > TURN_FIT_PX:
             return
         best.heading_deg = float((best.heading_deg + TURN_SIGN * angle) % 360.0)
         best.scale = float(best.scale * stretch)

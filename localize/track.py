@@ -7,7 +7,8 @@ first fix) follows the drone; it never sees the true poses.
   districts the classifier's votes point to (every district without a classifier), at the
   compass heading within its tolerance (:meth:`localize.locate.Locator.locate`). A confident
   answer starts a tentative track; a second one within reach of it (the speed limit) starts
-  the filter. The votes are the classifier's log-probabilities summed over the last few
+  the filter, which is *confirming* until its searches have been good for ``quality_frames``
+  frames, then *tracking* (converged). The votes are the classifier's log-probabilities summed over the last few
   frames, so one misclassified frame changes nothing.
 * **Tracking**: the filter predicts where the drone is; if a district's map holds the window
   about that position, the frame is searched only there, within three standard deviations
@@ -63,7 +64,11 @@ class TrackOptions:
         The widest search around a prediction (m).
     max_misses:
         Searches around the prediction in a row that find nothing before the filter is
-        dropped as lost (it may have locked onto a look-alike).
+        dropped as lost (featureless ground finds nothing too: the filter coasts over it).
+    min_quality:
+        The filter is dropped as lost when the median confidence of the last ``quality_frames``
+        answers of its searches falls below this: a look-alike matches worse than the place
+        itself. A new filter is *confirming* until ``quality_frames`` answers have passed.
     votes:
         Frames whose district probabilities are summed.
     single_frame, single_every:
@@ -78,7 +83,9 @@ class TrackOptions:
     max_speed_mps: float = 60.0
     lost_sigma_m: float = 120.0
     max_search_m: float = 150.0
-    max_misses: int = 8
+    max_misses: int = 20
+    min_quality: float = 0.75
+    quality_frames: int = 8
     votes: int = 5
     single_frame: bool = False
     single_every: int = 1
@@ -93,7 +100,7 @@ class FrameTrack:
     frame: int
     image: str
     time_s: float
-    state: str  # "lost", "tentative", "tracking"
+    state: str  # "lost", "tentative", "confirming" (a new filter), "tracking" (confirmed)
     mode: str  # "search", "near", "coast"
     fix: bool
     lon: float | None
@@ -174,6 +181,8 @@ class Tracker:
         self.altitude_scale = 1.0  # the true GSD over the altimeter's
         self.last_time: float | None = None
         self.misses = 0
+        self.quality: deque[float] = deque(maxlen=self.opt.quality_frames)
+        self.confirmed = False  # the filter's last quality_frames searches were good enough
         self.votes: deque[np.ndarray] = deque(maxlen=self.opt.votes)
 
     # -- coordinates ---------------------------------------------------------------------------
@@ -261,8 +270,15 @@ class Tracker:
                         fix = True
                         self._learn(answer, heading, gsd)
                 self.misses = 0 if fix else self.misses + 1
-                if self.misses >= opt.max_misses:
+                if answer is not None and answer.confidence is not None:
+                    self.quality.append(answer.confidence)
+                # judged from half the window on, so a look-alike is dropped soon after take-off
+                poor = 2 * len(self.quality) >= self.quality.maxlen and float(np.median(self.quality)) < opt.min_quality
+                if self.misses >= opt.max_misses or poor:
                     self.filter, self.misses = None, 0
+                    self.quality.clear()
+                elif len(self.quality) == self.quality.maxlen:
+                    self.confirmed = True
         else:
             mode = "search"
             districts = self._vote(image)
@@ -275,7 +291,8 @@ class Tracker:
                     if np.linalg.norm(z - z1) <= opt.max_speed_mps * span + 3 * opt.fix_sigma_m:
                         self.filter = _Filter(z, (z - z1) / span, opt.fix_sigma_m,
                                               math.sqrt(2) * opt.fix_sigma_m / span + opt.accel_mps2)
-                        self.tentative, self.misses = None, 0
+                        self.tentative, self.misses, self.confirmed = None, 0, False
+                        self.quality.clear()
                         fix = True
                         self._learn(answer, heading, gsd)
                     else:
@@ -284,7 +301,7 @@ class Tracker:
                     self.tentative = (time_s, z)
                     self._learn(answer, heading, gsd)
         if self.filter is not None:
-            state = "tracking"
+            state = "tracking" if self.confirmed else "confirming"
             lon, lat = self._lonlat(self.filter.x[:2])
             sigma = self.filter.sigma_m
             district = self.loc.covering(lon, lat) or self._inside(lon, lat)
@@ -322,7 +339,7 @@ class Tracker:
         (a running mean, so one poor estimate moves them little)."""
         if heading is not None and answer.heading_deg is not None:
             bias = (heading - answer.heading_deg + 180) % 360 - 180
-            self.compass_bias += 0.5 * ((bias - self.compass_bias + 180) % 360 - 180)
+            self.compass_bias += 0.3 * ((bias - self.compass_bias + 180) % 360 - 180)
         if answer.scale and math.isfinite(answer.scale):
             # the answer's scale is relative to the GSD it was searched at (already corrected)
             self.altitude_scale = float(np.clip(self.altitude_scale * answer.scale ** 0.5, 0.8, 1.25))
@@ -391,14 +408,19 @@ def _figures(errors: list[float]) -> dict[str, float]:
 
 def summarize(frames: list[FrameTrack]) -> TrackSummary:
     """The figures of a tracked flight: district accuracy per frame (the truth's district, or
-    none between maps), and the track's errors from the first frame of the filter on."""
+    none between maps), and, from the first frame of a confirmed filter on, the errors of the
+    frames the filter vouches for (state ``tracking``); ``tracked_share`` says how many of the
+    frames from there on those are, and ``any_position`` gives the errors of every position
+    reported from there on (confirming filters included)."""
     start = next((f.frame for f in frames if f.state == "tracking"), None)
     known = [f for f in frames if f.true_lon is not None]
     acc = float(np.mean([f.district == f.true_district for f in known])) if known else None
     after = [f for f in frames if start is not None and f.frame >= start]
-    errors = _figures([f.error_m for f in after]) if known else {}
-    if known and start is not None:
-        errors["untracked_after_convergence"] = int(sum(f.error_m is None for f in after))
+    errors: dict = {}
+    if known and after:
+        errors = _figures([f.error_m for f in after if f.state == "tracking"])
+        errors["tracked_share"] = float(np.mean([f.state == "tracking" for f in after]))
+        errors["any_position"] = _figures([f.error_m for f in after if f.error_m is not None])
     tried = [f for f in known if f.single]
     single = _figures([f.single_error_m for f in tried]) if tried else {}
     if tried:
