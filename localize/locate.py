@@ -412,11 +412,12 @@ class _DistrictSearch:
                 self._fine(best, feats[FINE_TAP])
         return cands
 
-    def turn(self, best: Candidate, qcells: torch.Tensor) -> None:
+    def turn(self, best: Candidate, qcells: torch.Tensor) -> bool:
         """Heading and scale residuals of a refined candidate from its query's four quadrants:
         each is searched close around where it should lie, and the rotation and scale that best
         map the quadrants' expected centres onto where they fit (least squares about the
-        window's centre) correct the candidate's heading and scale."""
+        window's centre) correct the candidate's heading and scale. False when the quadrants do
+        not agree (nothing changed)."""
         ref = self.store.reference
         _, h, w = qcells.shape
         h2, w2 = h // 2, w // 2
@@ -425,7 +426,7 @@ class _DistrictSearch:
             m = ref.search(qcells[:, i0:i0 + h2, j0:j0 + w2], best.col + j0 * ref.cell_px,
                            best.row + i0 * ref.cell_px, QUADRANT_SEARCH_PX)
             if m is None or m.border:
-                return
+                return False
             centre = np.array([j0 + w2 / 2, i0 + h2 / 2]) * ref.cell_px
             expected.append(centre)
             found.append(centre + [m.col - best.col - j0 * ref.cell_px, m.row - best.row - i0 * ref.cell_px])
@@ -438,9 +439,10 @@ class _DistrictSearch:
         fit = stretch * p @ np.array([[math.cos(a), math.sin(a)], [-math.sin(a), math.cos(a)]])
         # four quadrants that disagree with one turn and scale (a poor or partial match) say nothing
         if abs(angle) > 15 or not 0.8 < stretch < 1.25 or np.sqrt(np.mean((q - fit) ** 2)) > TURN_FIT_PX:
-            return
+            return False
         best.heading_deg = float((best.heading_deg + TURN_SIGN * angle) % 360.0)
         best.scale = float(best.scale * stretch)
+        return True
 
     def _fine(self, best: Candidate, fine_maps: torch.Tensor, reuse: bool = False) -> None:
         """Metres: the best candidate's position from block2 maps, within two refinement cells, read

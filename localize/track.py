@@ -69,6 +69,9 @@ class TrackOptions:
         The filter is dropped as lost when the median confidence of the last ``quality_frames``
         answers of its searches falls below this: a look-alike matches worse than the place
         itself. A new filter is *confirming* until ``quality_frames`` answers have passed.
+    forget_s:
+        After a confirmed filter is lost, new answers must lie within the speed limit's reach
+        of where it was, for this long (s).
     votes:
         Frames whose district probabilities are summed.
     single_frame, single_every:
@@ -84,6 +87,7 @@ class TrackOptions:
     lost_sigma_m: float = 120.0
     max_search_m: float = 150.0
     max_misses: int = 20
+    forget_s: float = 120.0
     min_quality: float = 0.75
     quality_frames: int = 8
     votes: int = 5
@@ -183,6 +187,7 @@ class Tracker:
         self.misses = 0
         self.quality: deque[float] = deque(maxlen=self.opt.quality_frames)
         self.confirmed = False  # the filter's last quality_frames searches were good enough
+        self.last_known: tuple[float, np.ndarray, float] | None = None  # (time, xy, sigma) of a lost confirmed filter
         self.votes: deque[np.ndarray] = deque(maxlen=self.opt.votes)
 
     # -- coordinates ---------------------------------------------------------------------------
@@ -246,7 +251,7 @@ class Tracker:
         if self.filter is not None:
             self.filter.predict(dt, opt.accel_mps2)
             if self.filter.sigma_m > opt.lost_sigma_m:
-                self.filter = None
+                self._drop(time_s)
         if self.tentative is not None and time_s - self.tentative[0] > 10.0:
             self.tentative = None
         mode, fix, answer = "coast", False, None
@@ -275,15 +280,14 @@ class Tracker:
                 # judged from half the window on, so a look-alike is dropped soon after take-off
                 poor = 2 * len(self.quality) >= self.quality.maxlen and float(np.median(self.quality)) < opt.min_quality
                 if self.misses >= opt.max_misses or poor:
-                    self.filter, self.misses = None, 0
-                    self.quality.clear()
+                    self._drop(time_s)
                 elif len(self.quality) == self.quality.maxlen:
                     self.confirmed = True
         else:
             mode = "search"
             districts = self._vote(image)
             answer = self._search(image, gsd * self.altitude_scale, heading, districts)
-            if self._counts(answer):
+            if self._counts(answer) and self._reachable(self._xy(answer.lon, answer.lat), time_s):
                 z = self._xy(answer.lon, answer.lat)
                 if self.tentative is not None:
                     t1, z1 = self.tentative
@@ -315,6 +319,25 @@ class Tracker:
             sigma_m=sigma, district=district, confidence=None if answer is None else answer.confidence,
             heading_deg=None if answer is None else answer.heading_deg, seconds=time.perf_counter() - t0,
             answer_lon=None if answer is None else answer.lon, answer_lat=None if answer is None else answer.lat)
+
+    def _drop(self, time_s: float) -> None:
+        """Lose the filter; a confirmed one leaves where it was, which bounds where the drone
+        can be found again (:meth:`_reachable`)."""
+        if self.confirmed and self.filter is not None:
+            self.last_known = (time_s, self.filter.x[:2].copy(), self.filter.sigma_m)
+        self.filter, self.misses, self.confirmed = None, 0, False
+        self.quality.clear()
+
+    def _reachable(self, z: np.ndarray, time_s: float) -> bool:
+        """Whether a position (local metres) can be reached at the speed limit from where a
+        confirmed filter was lost (always, with no such filter, or after ``forget_s``)."""
+        if self.last_known is None:
+            return True
+        t, xy, sigma = self.last_known
+        if time_s - t > self.opt.forget_s:
+            self.last_known = None
+            return True
+        return float(np.linalg.norm(z - xy)) <= self.opt.max_speed_mps * (time_s - t) + 3 * sigma + 50.0
 
     def _counts(self, answer: Candidate | None) -> bool:
         """Whether an answer is a fix: confident, and not on the edge of where its map's windows fit."""

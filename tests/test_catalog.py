@@ -121,8 +121,10 @@ def test_interrupted_build_resumes(tmp_path, serve):
                                                     [lon, 30.06], [lon, 30.04]]]}
         cat.add_district(f"d{i}", f"D{i}", geom, {"reference": srv.template()}, 16)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    # a suite started in the background (``cmd &``) ignores SIGINT, and so would the child
     proc = subprocess.Popen([sys.executable, "-m", "catalog", "build", "-c", str(root), "--jobs", "1"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 60
     while time.time() < deadline and not (root / "d0" / "reference.tif").exists():
         time.sleep(0.05)

@@ -182,3 +182,23 @@ def test_featureless_frames_do_not_derail_the_track(demo_flight, tmp_path, run_d
     assert any(x["fix"] == "True" for x in rows[7:12])
     err_m = [float(x["error_m"]) for x in rows[summary["converged_at"]:] if x["state"] == "tracking"]
     assert err_m and max(err_m) <= 50, err_m
+
+
+def test_cli_refuses_bad_flights(demo_flight, tmp_path, run_dus):
+    """Bad paths and cameras: one line, exit code 2, nothing written."""
+    out, _ = demo_flight
+    cat = out / "flight-catalog"
+    point = tmp_path / "point.geojson"
+    point.write_text(json.dumps({"type": "Point", "coordinates": [31.3, 30.06]}))
+    cases = {
+        "LineString": ["--path", point],
+        "two points": ["--path", _line(tmp_path, [[31.3, 30.06]], "one.geojson")],
+        "no district": ["--path", _line(tmp_path, [[10.0, 50.0], [10.01, 50.0]], "far.geojson")],
+        "altitude": ["--random", "--altitude", "0"],
+        "fov": ["--random", "--fov", "180"],
+    }
+    for needle, args in cases.items():
+        code, _, err = run_dus(["fly", "-c", cat, *args, "--frames", "5", "--out-dir", tmp_path / "f"])
+        assert code == 2 and needle in err and len(err.splitlines()) == 1, (needle, err)
+        assert not (tmp_path / "f").exists()
+    assert leftovers(tmp_path) == []
