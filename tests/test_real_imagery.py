@@ -112,5 +112,5 @@ def test_naip_flight_is_tracked(shared_data, tmp_path, run_dus):
     start = summary["converged_at"]  # the first frame of a confirmed filter
     assert start is not None and start <= 20
     errors = [float(r["error_m"]) for r in rows[start:] if r["state"] == "tracking"]
-    # measured here: median 2.4 m, max 9.8 m (seed 0)
+    # measured here: converged at frame 9, then median 3.7 m, max 6.4 m (seed 0)
     assert np.median(errors) <= 5 and max(errors) <= 50, errors
