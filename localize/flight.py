@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 import json
 import math
 import shutil
@@ -374,7 +375,7 @@ def _expose(img: np.ndarray, pose: FramePose, faults: Faults, rng: np.random.Gen
     img = 255 * np.clip(img * gain / 255, 0, 1) ** gamma
     n = rng.uniform(0, faults.blur_px)
     if n >= 1:
-        k = int(math.ceil(n)) | 1
+        k = math.ceil(n) | 1
         kernel = np.zeros((k, k), np.float32)
         kernel[:, k // 2] = 1.0 / k
         img = cv2.filter2D(img, -1, kernel, borderType=cv2.BORDER_REFLECT)
@@ -426,11 +427,13 @@ def fly(plan: FlightPlan, maps: dict[str, DistrictMap], out_dir: str | Path, *, 
         for i, pose in enumerate(poses):
             rng = np.random.default_rng([plan.seed, 2, pose.index])
             img, share = renderer.render(pose, plan.faults, rng)
-            covered += share >= 0.5
+            covered += int(share >= 0.5)
             pose = FramePose(pose.index, pose.time_s, pose.lon, pose.lat, pose.altitude_m, pose.heading_deg,
                              renderer.district_at(pose.lon, pose.lat))
             truth.append(pose)
             ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            if not ok:
+                raise FlightError(f"cannot encode frame {pose.index} as PNG")
             (tmp / pose.image).write_bytes(png.tobytes())
             if progress:
                 progress("frames", i + 1, len(poses))
@@ -511,7 +514,7 @@ def read_flight(root: str | Path) -> Flight:
         if not (math.isfinite(t) and math.isfinite(alt) and alt > 0 and math.isfinite(fov) and 0 < fov < 180):
             raise FlightError(f"{table} line {n}: time, altitude > 0 and fov in (0, 180) must be finite numbers")
         readings.append(Reading(image, t, head, alt, fov))
-    if any(b.time_s <= a.time_s for a, b in zip(readings, readings[1:])):
+    if any(b.time_s <= a.time_s for a, b in itertools.pairwise(readings)):
         raise FlightError(f"{table}: frame times must increase")
     truth = None
     poses = root / POSES_FILE

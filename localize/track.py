@@ -424,7 +424,7 @@ def _figures(errors: list[float]) -> dict[str, float]:
     e = np.asarray([v for v in errors if v is not None], np.float64)
     if not len(e):
         return {}
-    return {"n": int(len(e)), "median": float(np.median(e)), "p90": float(np.percentile(e, 90)),
+    return {"n": len(e), "median": float(np.median(e)), "p90": float(np.percentile(e, 90)),
             "max": float(e.max()), "within_10m": float(np.mean(e <= 10)), "within_25m": float(np.mean(e <= 25)),
             "within_50m": float(np.mean(e <= 50))}
 

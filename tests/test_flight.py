@@ -10,9 +10,9 @@ import cv2
 import numpy as np
 import pytest
 import rasterio
+from conftest import leftovers, make_map
 from rasterio.windows import Window
 
-from conftest import leftovers, make_map
 from geotiles.maps import DistrictMap
 from localize.errors import FlightError
 from localize.flight import Camera, Faults, FlightPlan, FramePose, FrameRenderer, fly, read_flight, read_path
@@ -143,7 +143,7 @@ def test_flight_across_a_boundary_is_tracked(demo_flight):
     from catalog.demo import _flight_md
 
     out, r = demo_flight
-    rows = list(csv.DictReader(open(out / "track.csv")))
+    rows = list(csv.DictReader((out / "track.csv").read_text().splitlines()))
     assert len(rows) == r["frames"] == 36 and r["districts"] == ["nasr-city", "sheikh-zayed"]
     assert (out / "track-map.png").stat().st_size > 10_000 and (out / "track-errors.png").is_file()
     start = r["converged_at"]  # the first frame of a confirmed filter
@@ -177,7 +177,7 @@ def test_featureless_frames_do_not_derail_the_track(demo_flight, tmp_path, run_d
     code, res, err = run_dus(["track", flight, "-c", out / "flight-catalog", "-o", track, "-q"])
     assert code == 0, err
     summary = json.loads(res)
-    rows = list(csv.DictReader(open(tmp_path / "track.csv")))
+    rows = list(csv.DictReader((tmp_path / "track.csv").read_text().splitlines()))
     assert not any(x["fix"] == "True" for x in rows[4:7])
     assert any(x["fix"] == "True" for x in rows[7:12])
     err_m = [float(x["error_m"]) for x in rows[summary["converged_at"]:] if x["state"] == "tracking"]

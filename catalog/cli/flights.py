@@ -8,7 +8,15 @@ from pathlib import Path
 
 import click
 
-from .options import catalog_option, out_dir_option, output_option, overwrite_option, progress_printer, quiet_option, seed_option
+from .options import (
+    catalog_option,
+    out_dir_option,
+    output_option,
+    overwrite_option,
+    progress_printer,
+    quiet_option,
+    seed_option,
+)
 
 
 @click.command("fly")
@@ -38,7 +46,8 @@ def fly_cmd(root, path_file, random_path, altitude, fov, size_px, frames, speed,
     """Render a drone flight from the catalog's query maps: frames, the drone's readings, the truth."""
     import numpy as np
 
-    from localize.flight import Camera, Faults, FlightPlan, fly, random_path as make_path, read_path
+    from localize.flight import Camera, Faults, FlightPlan, fly, read_path
+    from localize.flight import random_path as make_path
 
     from ..flights import query_maps
     from ..store import DistrictCatalog
