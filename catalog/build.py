@@ -22,7 +22,7 @@ from geotiles import interrupts
 from localize.registry import DEFAULT_BACKBONE
 
 from .errors import UnknownStage
-from .store import District, DistrictCatalog
+from .store import District, DistrictCatalog, projection_of
 
 
 @dataclass
@@ -49,41 +49,31 @@ class BuildReport:
         return f"built {len(self.built)}, up to date {len(self.skipped)}, in {self.seconds:.1f} s"
 
 
-def _projection_of(path: Path) -> dict[str, Any]:
-    import rasterio
-
-    with rasterio.open(path) as ds:
-        epsg = ds.crs.to_epsg()
-        return {"code": f"EPSG:{epsg}" if epsg else ds.crs.to_wkt(), "transform": list(ds.transform)[:6],
-                "shape": [ds.height, ds.width]}
-
-
 #: The provider prefix of a district made from local GeoTIFFs (:meth:`DistrictCatalog.add_maps`).
 LOCAL_PROVIDER = "file:"
 #: Windows and strides of the stages are given in pixels at this zoom and sized on the ground.
 WINDOW_ZOOM = 17
 
 
-def ground_px(map_path: Path, px: int) -> int:
-    """``px`` pixels of zoom :data:`WINDOW_ZOOM` as pixels of the map at ``map_path``, by their
-    ground size at the map's latitude: a zoom-17 map keeps ``px``, a 5 m/px map at 47 N gets
-    ``px`` * 0.81 / 5. Windows stay the same ground size (500 px: 515 m over Cairo) whatever
-    the map's resolution."""
+def ground_scale(map_path: Path) -> float:
+    """Pixels of the map at ``map_path`` per pixel of zoom :data:`WINDOW_ZOOM`, by their ground
+    size at the map's latitude: 1 for a zoom-17 map, 0.81 / 5 for a 5 m/px map at 47 N. Windows
+    sized with it keep their ground size (500 px: 515 m over Cairo) whatever the resolution."""
     from geotiles.maps import DistrictMap
     from geotiles.tilemath import gsd_m_at
 
-    if px == 0:
-        return 0
     with DistrictMap(map_path) as m:
         lat = float(m.lonlat(m.width / 2, m.height / 2)[1])
-        return max(1, round(px * gsd_m_at(lat, WINDOW_ZOOM) / m.gsd_m))
+        return gsd_m_at(lat, WINDOW_ZOOM) / m.gsd_m
 
 
 def on_ground(map_path: Path, params: dict[str, Any], keys: tuple[str, ...]) -> dict[str, Any]:
-    """``params`` with the pixel sizes under ``keys`` sized on the ground (:func:`ground_px`)."""
+    """``params`` with the zoom-17 pixel sizes under ``keys`` sized on the ground
+    (:func:`ground_scale`); a nonzero size stays at least 1 px, a window at least the minimum."""
     from geotiles.samplers import MIN_WINDOW_PX
 
-    out = {**params, **{k: ground_px(map_path, params[k]) for k in keys}}
+    k = ground_scale(map_path)
+    out = {**params, **{key: max(1, round(params[key] * k)) if params[key] else 0 for key in keys}}
     if "window" in keys:
         out["window"] = max(MIN_WINDOW_PX, out["window"])
     return out
@@ -107,7 +97,7 @@ def fetch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True) -> list[T
         def run(out: Path, provider=provider) -> dict[str, Any]:
             fetch(provider, out, area=shape(d.geometry), zoom=d.zoom, crop=True, overwrite=True, quiet=quiet,
                   options=DownloadOptions(cache_dir=cache_dir("tiles")))
-            return _projection_of(out)
+            return projection_of(out)
 
         tasks.append(Task(d.slug, f"{role}-map", path, params, ["data", role], run))
     return tasks

@@ -44,6 +44,16 @@ MEDIA = {
 }
 
 
+def projection_of(path: str | Path) -> dict[str, Any]:
+    """The projection extension's fields (code, transform, shape) of a raster file."""
+    import rasterio
+
+    with rasterio.open(path) as ds:
+        epsg = ds.crs.to_epsg()
+        return {"code": f"EPSG:{epsg}" if epsg else ds.crs.to_wkt(), "transform": list(ds.transform)[:6],
+                "shape": [ds.height, ds.width]}
+
+
 def check_slug(slug: str) -> str:
     """Return ``slug`` if it is safe as a folder name (lowercase letters, digits, inner dashes)."""
     if not isinstance(slug, str) or not _SLUG.match(slug):
@@ -179,8 +189,9 @@ class DistrictCatalog:
             outline = ref.outline()
             lat = float(ref.lonlat(ref.width / 2, ref.height / 2)[1])
             zoom = zoom_for_gsd(lat, ref.gsd_m)
-        for path in maps.values():
-            DistrictMap(path).close()
+        for role, path in maps.items():
+            if role != "reference":
+                DistrictMap(path).close()  # checked before anything is written
         geom = geometry or outline
         t = DistrictTemplate(slug, name, tuple(shape(geom).bounds),
                              {role: f"file:{Path(p).name}" for role, p in maps.items()}, zoom)
@@ -190,14 +201,10 @@ class DistrictCatalog:
         for role, src in sorted(maps.items()):
             out = folder / f"{role}.tif"
             atomic_copy(src, out)
-            with DistrictMap(out) as m:
-                epsg = m.crs.to_epsg()
-                projection = {"code": f"EPSG:{epsg}" if epsg else m.crs.to_wkt(),
-                              "transform": list(m.transform)[:6], "shape": [m.height, m.width]}
             self.record(slug, f"{role}-map", out, ["data", role],
                         {"parameters": {"stage": "fetch", "provider": f"file:{Path(src).name}", "zoom": zoom,
                                         "geometry": json.loads(json.dumps(geom)), "crop": False}},
-                        projection=projection)
+                        projection=projection_of(out))
         return self.district(slug)
 
     def _item(self, slug: str) -> pystac.Item:

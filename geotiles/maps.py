@@ -36,7 +36,7 @@ from rasterio.enums import MaskFlags, Resampling
 from rasterio.windows import Window
 
 from .errors import RasterError
-from .geodesy import ground_m_per_px, polygon, to_lonlat
+from .geodesy import from_lonlat, ground_m_per_px, polygon, to_lonlat
 
 #: How a GeoTIFF marks its invalid pixels.
 MASK_KINDS = ("none", "nodata", "alpha", "internal")
@@ -65,6 +65,12 @@ class Georef:
     def lonlat(self, col, row) -> tuple[np.ndarray, np.ndarray]:
         """(lon, lat) degrees of pixel positions (col, row), element-wise."""
         return to_lonlat(self.crs, *self.xy(col, row))
+
+    def px(self, lon: float, lat: float) -> tuple[float, float]:
+        """Pixel position (col, row) of (lon, lat) degrees: the inverse of :meth:`lonlat`."""
+        x, y = from_lonlat(self.crs, lon, lat)
+        col, row = ~self.transform @ (float(x), float(y))
+        return float(col), float(row)
 
     def window_centre(self, col, row, size: float) -> tuple[np.ndarray, np.ndarray]:
         """Map-CRS centre of square windows of ``size`` px at upper-left (col, row)."""

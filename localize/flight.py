@@ -31,7 +31,7 @@ import math
 import shutil
 import tempfile
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -289,8 +289,7 @@ class FrameRenderer:
     def district_at(self, lon: float, lat: float) -> str | None:
         """The district whose map covers (lon, lat) with valid pixels, if any."""
         for name, m in self.maps.items():
-            x, y = from_lonlat(m.crs, lon, lat)
-            col, row = ~m.transform @ (float(x), float(y))
+            col, row = m.georef.px(lon, lat)
             if 0 <= col < m.width and 0 <= row < m.height:
                 from rasterio.windows import Window
 
@@ -408,6 +407,7 @@ def fly(plan: FlightPlan, maps: dict[str, DistrictMap], out_dir: str | Path, *, 
 
     The folder is written beside itself under a temporary name and renamed when complete;
     an existing folder is replaced only with ``overwrite``, and only if it is a flight folder.
+    A path that passes over no district map is refused before anything is written.
     """
     out = Path(out_dir)
     if out.exists():
@@ -418,19 +418,18 @@ def fly(plan: FlightPlan, maps: dict[str, DistrictMap], out_dir: str | Path, *, 
     if not out.parent.is_dir():
         raise FlightError(f"parent folder does not exist: {out.parent}")
     renderer = FrameRenderer(maps, plan.camera)
-    poses = plan.poses()
+    poses = [replace(p, district=renderer.district_at(p.lon, p.lat)) for p in plan.poses()]
+    if not any(p.district for p in poses):
+        raise FlightError("the path passes over no district of the catalog: draw it over the query maps")
     readings = plan.readings(poses)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
         (tmp / FRAMES_DIR).mkdir()
-        truth, covered = [], 0
+        covered = 0
         for i, pose in enumerate(poses):
             rng = np.random.default_rng([plan.seed, 2, pose.index])
             img, share = renderer.render(pose, plan.faults, rng)
             covered += int(share >= 0.5)
-            pose = FramePose(pose.index, pose.time_s, pose.lon, pose.lat, pose.altitude_m, pose.heading_deg,
-                             renderer.district_at(pose.lon, pose.lat))
-            truth.append(pose)
             ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
             if not ok:
                 raise FlightError(f"cannot encode frame {pose.index} as PNG")
@@ -438,7 +437,7 @@ def fly(plan: FlightPlan, maps: dict[str, DistrictMap], out_dir: str | Path, *, 
             if progress:
                 progress("frames", i + 1, len(poses))
         _write_cameras(tmp / CAMERAS_FILE, readings)
-        _write_poses(tmp / POSES_FILE, truth, plan)
+        _write_poses(tmp / POSES_FILE, poses, plan)
         doc = {"path": [list(p) for p in plan.path], "frames": len(poses), "speed_mps": plan.speed,
                "rate_hz": plan.rate_hz, "camera": asdict(plan.camera), "faults": asdict(plan.faults),
                "seed": plan.seed, "length_m": path_length_m(plan.path)}
@@ -449,7 +448,7 @@ def fly(plan: FlightPlan, maps: dict[str, DistrictMap], out_dir: str | Path, *, 
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    names = sorted({p.district for p in truth if p.district})
+    names = sorted({p.district for p in poses if p.district})
     return FlightSummary(out, len(poses), int(covered), min(plan.speed * poses[-1].time_s, path_length_m(plan.path)),
                          poses[-1].time_s, names)
 

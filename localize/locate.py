@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 import torch
 
-from geotiles.geodesy import from_lonlat, geodesic_m, point_feature
+from geotiles.geodesy import geodesic_m, point_feature
 from geotiles.maps import DistrictMap
 
 from .backbones import Backbone
@@ -47,8 +47,6 @@ MARGIN_SCALE = 0.02
 QUADRANT_SEARCH_PX = 24.0
 #: The most a quadrant fit may miss its quadrants by (map px, RMS) for its turn to count.
 TURN_FIT_PX = 3.0
-#: How a quadrant fit's turn (clockwise, map px) corrects the assumed heading.
-TURN_SIGN = 1.0
 #: Forward passes at once (bounds memory when many poses are tried).
 BATCH = 8
 
@@ -244,16 +242,19 @@ class Locator:
         return [(self.classifier.classes[k], float(p[k])) for k in keep]
 
     def locate(self, image: np.ndarray, gsd_m: float, heading_deg: float | None = None, *,
-               heading_tolerance_deg: float = 0.0, scale_tolerance: float = 0.0) -> list[Candidate]:
+               heading_tolerance_deg: float = 0.0, scale_tolerance: float = 0.0,
+               districts: list[str] | None = None) -> list[Candidate]:
         """Candidates for one query image (H, W, 3) uint8, best first.
 
         ``heading_deg`` is where the image's top points (None: unknown, the whole circle is
         searched), known within ``heading_tolerance_deg``; ``gsd_m`` is known within the
-        fraction ``scale_tolerance``.
+        fraction ``scale_tolerance``. ``districts`` are searched when given, else those
+        :meth:`districts_for` picks.
         """
         poses = search_poses(heading_deg, heading_tolerance_deg, scale_tolerance)
         found: list[Candidate] = []
-        for district, prob in self.districts_for(image):
+        chosen = self.districts_for(image) if districts is None else [(d, None) for d in districts]
+        for district, prob in chosen:
             found += _DistrictSearch(self, self.stores[district], image, gsd_m, poses, prob).run()
         if self.refine:
             found.sort(key=lambda c: (c.refined, c.support if c.support is not None else -np.inf), reverse=True)
@@ -337,10 +338,9 @@ class Locator:
 
 def _upper_left(st: FeatureStore, lon: float, lat: float) -> tuple[float, float]:
     """Upper-left map px (col, row) of the store's window centred on (lon, lat)."""
-    x, y = from_lonlat(st.georef.crs, lon, lat)
-    col, row = ~st.transform @ (float(x), float(y))
+    col, row = st.georef.px(lon, lat)
     half = st.grid.window_px / 2
-    return float(col - half), float(row - half)
+    return col - half, row - half
 
 
 def _window_inside(st: FeatureStore, col: float, row: float) -> bool:
@@ -440,7 +440,7 @@ class _DistrictSearch:
         # four quadrants that disagree with one turn and scale (a poor or partial match) say nothing
         if abs(angle) > 15 or not 0.8 < stretch < 1.25 or np.sqrt(np.mean((q - fit) ** 2)) > TURN_FIT_PX:
             return False
-        best.heading_deg = float((best.heading_deg + TURN_SIGN * angle) % 360.0)
+        best.heading_deg = float((best.heading_deg + angle) % 360.0)  # clockwise in map px is clockwise on the ground
         best.scale = float(best.scale * stretch)
         return True
 

@@ -204,35 +204,34 @@ class Tracker:
 
     # -- the districts to search when lost ---------------------------------------------------------
     def _vote(self, image: np.ndarray) -> list[str]:
+        """The districts to search for a lost frame: the two best by the votes with this frame's
+        (every district without a classifier)."""
         clf = self.loc.classifier
         if clf is None:
             return list(self.loc.stores)
         p = clf.predict_image(image, self.loc._cls_backbone)
         self.votes.append(np.log(np.clip(p, 1e-4, 1.0)))
-        total = np.sum(self.votes, axis=0)
-        order = [clf.classes[int(k)] for k in np.argsort(-total) if clf.classes[int(k)] in self.loc.stores]
-        return order[:2]
+        return self._ranked()[:2]
 
-    def _voted(self) -> str | None:
+    def _ranked(self) -> list[str]:
+        """The districts with a store, best first by the summed votes (none before any vote)."""
         clf = self.loc.classifier
         if clf is None or not self.votes:
-            return None
+            return []
         total = np.sum(self.votes, axis=0)
-        for k in np.argsort(-total):
-            if clf.classes[int(k)] in self.loc.stores:
-                return clf.classes[int(k)]
-        return None
+        return [clf.classes[int(k)] for k in np.argsort(-total) if clf.classes[int(k)] in self.loc.stores]
+
+    def _voted(self) -> str | None:
+        return next(iter(self._ranked()), None)
 
     def _search(self, image: np.ndarray, gsd: float, heading: float | None, districts: list[str]) -> Candidate | None:
-        """A full search of the frame over ``districts``; its best refined answer."""
+        """A full search of the frame over ``districts``; its best refined answer (a district the
+        frame is too small for is skipped)."""
         found: list[Candidate] = []
         tol = self.opt.heading_tolerance_deg if heading is not None else 0.0
-        from .locate import _DistrictSearch, search_poses
-
-        poses = search_poses(heading, tol)
         for d in districts:
             try:
-                found += _DistrictSearch(self.loc, self.loc.stores[d], image, gsd, poses, None).run()
+                found += self.loc.locate(image, gsd, heading, heading_tolerance_deg=tol, districts=[d])
             except QueryError:
                 continue
         refined = [c for c in found if c.refined]
@@ -273,7 +272,7 @@ class Tracker:
                     if self.filter.gate(z, opt.fix_sigma_m) <= GATE:
                         self.filter.update(z, opt.fix_sigma_m)
                         fix = True
-                        self._learn(answer, heading, gsd)
+                        self._learn(answer, heading)
                 self.misses = 0 if fix else self.misses + 1
                 if answer is not None and answer.confidence is not None:
                     self.quality.append(answer.confidence)
@@ -287,8 +286,8 @@ class Tracker:
             mode = "search"
             districts = self._vote(image)
             answer = self._search(image, gsd * self.altitude_scale, heading, districts)
-            if self._counts(answer) and self._reachable(self._xy(answer.lon, answer.lat), time_s):
-                z = self._xy(answer.lon, answer.lat)
+            z = self._xy(answer.lon, answer.lat) if answer is not None else None
+            if self._counts(answer) and self._reachable(z, time_s):
                 if self.tentative is not None:
                     t1, z1 = self.tentative
                     span = max(time_s - t1, 1e-3)
@@ -298,12 +297,12 @@ class Tracker:
                         self.tentative, self.misses, self.confirmed = None, 0, False
                         self.quality.clear()
                         fix = True
-                        self._learn(answer, heading, gsd)
+                        self._learn(answer, heading)
                     else:
                         self.tentative = (time_s, z)
                 else:
                     self.tentative = (time_s, z)
-                    self._learn(answer, heading, gsd)
+                    self._learn(answer, heading)
         if self.filter is not None:
             state = "tracking" if self.confirmed else "confirming"
             lon, lat = self._lonlat(self.filter.x[:2])
@@ -346,18 +345,15 @@ class Tracker:
 
     def _inside(self, lon: float, lat: float) -> str | None:
         """The district whose map holds (lon, lat), even where no whole window fits."""
-        from geotiles.geodesy import from_lonlat
-
         for name, st in self.loc.stores.items():
-            x, y = from_lonlat(st.georef.crs, lon, lat)
-            col, row = ~st.transform @ (float(x), float(y))
+            col, row = st.georef.px(lon, lat)
             ref = st.reference
             i, j = int(row // ref.cell_px), int(col // ref.cell_px)
             if 0 <= i < ref.shape[0] and 0 <= j < ref.shape[1] and ref.valid[i, j] > 0.5:
                 return name
         return None
 
-    def _learn(self, answer: Candidate, heading: float | None, gsd: float) -> None:
+    def _learn(self, answer: Candidate, heading: float | None) -> None:
         """The compass bias and the altimeter's scale, from a fix's estimated heading and scale
         (a running mean, so one poor estimate moves them little)."""
         if heading is not None and answer.heading_deg is not None:

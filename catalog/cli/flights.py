@@ -61,24 +61,11 @@ def fly_cmd(root, path_file, random_path, altitude, fov, size_px, frames, speed,
         path = read_path(path_file) if path_file else make_path(maps, np.random.default_rng([seed, 0]))
         plan = FlightPlan(path=path, frames=frames, speed_mps=speed, rate_hz=rate, camera=camera,
                           faults=Faults.none() if no_faults else Faults(), seed=seed)
-        _check_over_maps(plan, maps)
         s = fly(plan, maps, out_dir, overwrite=overwrite, progress=progress_printer(quiet))
     finally:
         for m in maps.values():
             m.close()
     click.echo(s.line())
-
-
-def _check_over_maps(plan, maps) -> None:
-    """Refuse a path that passes over no district map at all."""
-    from localize.errors import FlightError
-    from localize.flight import FrameRenderer
-
-    r = FrameRenderer(maps, plan.camera)
-    poses = plan.poses()
-    step = max(1, len(poses) // 200)
-    if not any(r.district_at(p.lon, p.lat) for p in poses[::step]):
-        raise FlightError("the path passes over no district of the catalog: draw it over the query maps")
 
 
 @click.command("track")
