@@ -21,7 +21,7 @@ from typing import Any
 from geotiles import interrupts
 from localize.registry import DEFAULT_BACKBONE
 
-from .errors import UnknownStage
+from .errors import CorruptCatalog, UnknownStage
 from .store import District, DistrictCatalog, projection_of
 
 
@@ -79,7 +79,7 @@ def on_ground(map_path: Path, params: dict[str, Any], keys: tuple[str, ...]) -> 
     return out
 
 
-def fetch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True) -> list[Task]:
+def fetch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True, verify: bool = False) -> list[Task]:
     """The fetch stage: one district map per role, cut to the district's polygon."""
     from shapely.geometry import shape
 
@@ -90,7 +90,12 @@ def fetch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True) -> list[T
     tasks = []
     for role, provider in sorted(d.providers.items()):
         if provider.startswith(LOCAL_PROVIDER):
-            continue  # a local map, copied in and recorded by ``dus catalog add``
+            # a local map, copied in and recorded by ``dus catalog add``: nothing can rebuild it
+            art = d.artefacts.get(f"{role}-map")
+            if art is None or art.changed(verify):
+                raise CorruptCatalog(f"{d.slug}'s {role} map {art.path if art else role} is missing or changed since "
+                                     f"it was added: add it again (dus catalog add)")
+            continue
         path = cat.root / d.slug / f"{role}.tif"
         params = {"stage": "fetch", "provider": provider, "zoom": d.zoom, "geometry": d.geometry, "crop": True}
 
@@ -229,10 +234,12 @@ CATALOG_STAGES = {"classifier", "retrieval"}
 
 def build(root: str | Path, *, stages: list[str] | None = None, jobs: int = 1, quiet: bool = True,
           log: Callable[[str], None] | None = None, districts: list[str] | None = None,
-          backbone: str | None = None) -> BuildReport:
+          backbone: str | None = None, verify: bool = False) -> BuildReport:
     """Build every stage (or ``stages``) for every district (or ``districts``) of the catalog at ``root``.
 
-    ``backbone`` overrides the classifier stage's (``vgg16``, the paper's).
+    ``backbone`` overrides the classifier stage's (``vgg16``, the paper's). A recorded file is
+    trusted when its size and modification time are those recorded, and hashed (sha256)
+    otherwise; ``verify`` hashes every file. A file that no longer matches is rebuilt.
     """
     t0 = time.perf_counter()
     unknown = [s for s in stages or [] if s not in STAGES]
@@ -250,10 +257,11 @@ def build(root: str | Path, *, stages: list[str] | None = None, jobs: int = 1, q
             for slug in districts or cat.slugs():
                 d = cat.district(slug)
                 cat.district_dir(slug)
-                tasks.extend(STAGES[stage](cat, d, quiet=quiet))
+                tasks.extend(fetch_tasks(cat, d, quiet=quiet, verify=verify) if stage == "fetch"
+                             else STAGES[stage](cat, d, quiet=quiet))
         todo = []
         for t in tasks:
-            if cat.up_to_date(t.slug, t.key, t.params):
+            if cat.up_to_date(t.slug, t.key, t.params, verify=verify):
                 report.skipped.append(f"{t.slug or cat.root.name}/{t.key}")
             else:
                 todo.append(t)

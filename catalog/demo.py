@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from geotiles.errors import InvalidParameter
-from geotiles.files import atomic_copy, atomic_write_text
+from geotiles.errors import InvalidParameter, OutputError
+from geotiles.files import atomic_copy, atomic_write_text, dumps_json
 from geotiles.imaging import write_png
 from geotiles.maps import DistrictMap
 from geotiles.samplers import GridSampler
@@ -60,9 +60,36 @@ def sample_windows(path: Path, size: int, stride: int) -> list[np.ndarray]:
         return [img for _, _, img, _ in m.windows(got.positions, size)]
 
 
+#: Everything the demo writes in its folder; a rerun replaces these and touches nothing else.
+DEMO_OUTPUTS = ("catalog", "flight-catalog", "thumbnails", "flight", "districts.png", "confusion.png",
+                "positions.geojson", "retrieval.md", "report.json", "report.md", "track.geojson", "track.csv",
+                "track-errors.png", "track-map.png", "track-summary.json")
+#: The mark of a folder the demo made (JSON: the outputs it owns).
+DEMO_MARK = ".dus-demo.json"
+
+
+def _is_legacy_demo(out: Path) -> bool:
+    try:
+        r = json.loads((out / "report.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(r, dict) and r.get("city") == "synthetic7" and "stages" in r
+
+
+def claim_demo_folder(out: Path) -> None:
+    """Make ``out`` the demo's: a new or empty folder, or one an earlier demo made (its
+    :data:`DEMO_MARK`); refuse any other folder, so that no file of the user's is touched."""
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"demo folder is a file: {out}")
+    if out.is_dir() and any(out.iterdir()) and not (out / DEMO_MARK).is_file() and not _is_legacy_demo(out):
+        raise OutputError(f"{out} holds files the demo did not make: give --out-dir a new or empty folder")
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / DEMO_MARK, dumps_json({"outputs": list(DEMO_OUTPUTS)}) + "\n")
+
+
 def run_demo(out: str | Path = "demo-out", *, size_px: int = DEMO_SIZE_PX, jobs: int = 2, quiet: bool = False,
              backbone: str = FAST_BACKBONE, flight: bool = True, log: Callable[[str], None] = print) -> dict:
-    """Run the demo into ``out`` (its ``catalog`` folder is made anew) and return the report;
+    """Run the demo into ``out`` (see :func:`claim_demo_folder`; its ``catalog`` is made anew) and return the report;
     ``flight`` adds the flight stage (:func:`flight_stage`)."""
     from localize.baselines import colour_histogram_baseline
 
@@ -70,7 +97,7 @@ def run_demo(out: str | Path = "demo-out", *, size_px: int = DEMO_SIZE_PX, jobs:
     if size_px < DEMO_MIN_SIZE_PX:
         raise InvalidParameter(f"demo districts must be at least {DEMO_MIN_SIZE_PX} px (500 px windows), got {size_px}")
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    claim_demo_folder(out)
     cat_dir = out / "catalog"
     if cat_dir.exists():
         shutil.rmtree(cat_dir)
@@ -117,7 +144,7 @@ def run_demo(out: str | Path = "demo-out", *, size_px: int = DEMO_SIZE_PX, jobs:
     if flight:
         report["stages"]["flight"] = flight_stage(out, log=log)
     report["seconds"] = round(time.perf_counter() - t0, 1)
-    atomic_write_text(out / "report.json", json.dumps(report, indent=2) + "\n")
+    atomic_write_text(out / "report.json", dumps_json(report, indent=2) + "\n")
     atomic_write_text(out / "report.md", markdown_report(report))
     log(f"report: {out / 'report.md'}  ({report['seconds']} s)")
     return report

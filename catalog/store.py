@@ -29,7 +29,7 @@ from pystac.extensions.projection import ProjectionExtension
 from shapely.geometry import box, mapping, shape
 
 from geotiles import __version__
-from geotiles.files import atomic_write_bytes, sha256_file
+from geotiles.files import atomic_write_bytes, dumps_json, sha256_file
 
 from .errors import CatalogError, CatalogExists, CatalogNotFound, CorruptCatalog, DistrictNotFound, InvalidSlug
 from .presets import DistrictTemplate, preset_districts
@@ -54,9 +54,25 @@ def projection_of(path: str | Path) -> dict[str, Any]:
                 "shape": [ds.height, ds.width]}
 
 
+def _relative_link(link: dict) -> dict:
+    """A catalog link made relative to the catalog folder: item links as ``./SLUG/SLUG.json``
+    (catalogs written before hrefs were relative held absolute paths, which break on a move)."""
+    href = str(link.get("href", ""))
+    if link.get("rel") == "item" and (href.startswith("/") or "://" in href):
+        p = Path(href.split("://", 1)[-1])
+        return {**link, "href": f"./{p.parent.name}/{p.name}"}
+    return link
+
+
+def _is_link(link: object) -> bool:
+    if not isinstance(link, dict):
+        raise CorruptCatalog("a catalog link is not an object")
+    return link.get("rel") not in ("self", "root")
+
+
 def check_slug(slug: str) -> str:
     """Return ``slug`` if it is safe as a folder name (lowercase letters, digits, inner dashes)."""
-    if not isinstance(slug, str) or not _SLUG.match(slug):
+    if not isinstance(slug, str) or not _SLUG.fullmatch(slug):
         raise InvalidSlug(f"bad slug {slug!r}: use 1-64 lowercase letters, digits and inner dashes (no dots or slashes)")
     return slug
 
@@ -70,6 +86,20 @@ class Artefact:
     sha256: str
     size: int
     provenance: dict[str, Any]
+    mtime_ns: int | None = None  # when it was recorded: a file with another mtime is hashed again
+
+    def changed(self, verify: bool = False) -> bool:
+        """Whether the file is gone or differs from what was recorded: size first, then the sha256
+        when the modification time moved (always with ``verify``)."""
+        try:
+            st = self.path.stat()
+        except OSError:
+            return True
+        if st.st_size != self.size:
+            return True
+        if verify or self.mtime_ns is None or st.st_mtime_ns != self.mtime_ns:
+            return sha256_file(self.path) != self.sha256
+        return False
 
 
 @dataclass
@@ -118,6 +148,7 @@ class DistrictCatalog:
             description=f"Deep Urban Signatures districts ({preset or 'custom'}) and their artefacts",
             title=f"dus {preset or 'custom'} catalog",
             extra_fields={"dus:preset": preset, "dus:version": __version__},
+            catalog_type=pystac.CatalogType.SELF_CONTAINED,
         )
         cat = cls(root, stac)
         for t in templates:
@@ -133,9 +164,17 @@ class DistrictCatalog:
         if not path.is_file():
             raise CatalogNotFound(f"no catalog at {root} (create one: dus catalog init {root} --preset synthetic7)")
         try:
-            stac = pystac.Catalog.from_file(str(path))
+            doc = json.loads(path.read_bytes())
+            if not isinstance(doc, dict) or not isinstance(doc.get("links", []), list):
+                raise CorruptCatalog(f"catalog at {root} is damaged: not a STAC catalog")
+            doc["links"] = [_relative_link(link) for link in doc.get("links", []) if _is_link(link)]
+            stac = pystac.Catalog.from_dict(doc, href=str(path.resolve()), migrate=False)
+            stac.set_root(stac)
+            stac.catalog_type = pystac.CatalogType.SELF_CONTAINED
             list(stac.get_items())  # resolve every item now, so damage is found here
-        except (json.JSONDecodeError, pystac.STACError, KeyError, TypeError, FileNotFoundError) as exc:
+        except (ValueError, pystac.STACError, KeyError, TypeError, AttributeError, OSError) as exc:
+            if isinstance(exc, CorruptCatalog):
+                raise
             raise CorruptCatalog(f"catalog at {root} is damaged: {exc}") from exc
         return cls(root, stac)
 
@@ -229,6 +268,7 @@ class DistrictCatalog:
             arts[key] = Artefact(
                 key, self.root / slug / Path(asset.href).name, checksum[4:] if checksum.startswith("1220") else checksum,
                 int(asset.extra_fields.get("file:size", 0)), asset.extra_fields.get("dus:provenance", {}),
+                asset.extra_fields.get("dus:mtime_ns"),
             )
         return District(slug, p.get("title", slug), item.geometry, tuple(item.bbox), p.get("dus:providers", {}),
                         int(p.get("dus:zoom", 17)), p.get("dus:style"), arts)
@@ -244,7 +284,8 @@ class DistrictCatalog:
         """Record a built file as an asset of the district (checksum and size computed here)."""
         item = self._item(slug)
         path = Path(path)
-        digest, size = sha256_file(path), path.stat().st_size
+        st = path.stat()
+        digest, size = sha256_file(path), st.st_size
         asset = pystac.Asset(href=f"./{path.name}", media_type=MEDIA.get(path.suffix), roles=roles,
                              title=title or key)
         item.add_asset(key, asset)
@@ -254,6 +295,7 @@ class DistrictCatalog:
         prov = {"date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), "tool_version": __version__,
                 **provenance}
         asset.extra_fields["dus:provenance"] = prov
+        asset.extra_fields["dus:mtime_ns"] = st.st_mtime_ns
         if projection:
             px = ProjectionExtension.ext(asset, add_if_missing=True)
             px.code, px.transform, px.shape = projection["code"], projection["transform"], projection["shape"]
@@ -270,8 +312,9 @@ class DistrictCatalog:
         """
         path = Path(path)
         arts = dict(self.stac.extra_fields.get("dus:artefacts") or {})
-        arts[key] = {"href": f"./{path.name}", "roles": roles, "file:size": path.stat().st_size,
-                     "file:checksum": "1220" + sha256_file(path),
+        st = path.stat()
+        arts[key] = {"href": f"./{path.name}", "roles": roles, "file:size": st.st_size,
+                     "file:checksum": "1220" + sha256_file(path), "dus:mtime_ns": st.st_mtime_ns,
                      "dus:provenance": {"date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
                                         "tool_version": __version__, **provenance}}
         self.stac.extra_fields["dus:artefacts"] = json.loads(json.dumps(arts))
@@ -284,21 +327,19 @@ class DistrictCatalog:
         out = {}
         for key, a in (self.stac.extra_fields.get("dus:artefacts") or {}).items():
             out[key] = Artefact(key, self.root / Path(a["href"]).name, a["file:checksum"][4:], int(a["file:size"]),
-                                a.get("dus:provenance", {}))
+                                a.get("dus:provenance", {}), a.get("dus:mtime_ns"))
         return out
 
     def up_to_date(self, slug: str | None, key: str, params: dict[str, Any], verify: bool = False) -> bool:
         """Whether ``key`` (of district ``slug``, or of the catalog when None) was built with
-        ``params`` and its file is still there, unchanged in size (and checksum, with ``verify``)."""
+        ``params`` and its file is still the one recorded (:meth:`Artefact.changed`)."""
         arts = self.city_artefacts() if slug is None else self.district(slug).artefacts
         art = arts.get(key)
         if art is None or not art.path.is_file():
             return False
         if art.provenance.get("parameters") != json.loads(json.dumps(params)):
             return False
-        if art.path.stat().st_size != art.size:
-            return False
-        return not verify or sha256_file(art.path) == art.sha256
+        return not art.changed(verify)
 
     # -- saving -------------------------------------------------------------------
     def _normalize(self) -> None:
@@ -319,7 +360,7 @@ class DistrictCatalog:
 
     @staticmethod
     def _write(path: Path, doc: dict) -> None:
-        atomic_write_bytes(path, (json.dumps(doc, indent=2) + "\n").encode())
+        atomic_write_bytes(path, (dumps_json(doc, indent=2) + "\n").encode())
 
     def validate(self) -> int:
         """Validate the catalog and every item against the STAC schemas; returns the item count."""

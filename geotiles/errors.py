@@ -14,6 +14,14 @@ class DusError(Exception):
     """Base class of every error raised on purpose by this project (any package)."""
 
 
+def first_line(exc: BaseException) -> str:
+    """The first non-empty line of an exception's message, or its type's name (for error texts)."""
+    for line in str(exc).splitlines():
+        if line.strip():
+            return line.strip()
+    return type(exc).__name__
+
+
 class GeotilesError(DusError):
     """Base class of :mod:`geotiles`' errors."""
 
@@ -36,6 +44,14 @@ class ProviderError(GeotilesError, ValueError):
 
 class ProviderUnreachable(GeotilesError, OSError):
     """The tile server could not be reached at all (connection refused, DNS, time-out)."""
+
+
+class ServerError(GeotilesError, OSError):
+    """A tile server that cannot listen where it was asked to (port in use, unknown host)."""
+
+
+class TilesFailed(GeotilesError, OSError):
+    """Tiles that kept failing after the retries (more than the caller accepts as gaps)."""
 
 
 class TooManyTiles(GeotilesError, ValueError):

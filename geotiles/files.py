@@ -9,14 +9,82 @@ an error never leaves a partial file behind.
 from __future__ import annotations
 
 import hashlib
+import json
+import math
 import os
+import re
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 from .errors import OutputError
+
+#: Temporary names: ``.{target name}.{pid}.{random}.part{suffix}``; the pid lets a later run on the
+#: same target tell a dead run's leftovers from a live run's work in progress.
+_TEMP_RE = r"\.{name}\.(?P<pid>\d+)\.[A-Za-z0-9_]+\.part"
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def default_mode(folder: bool = False) -> int:
+    """The mode a plain ``open()`` (or ``mkdir``) would give under the current umask."""
+    return (0o777 if folder else 0o666) & ~_umask()
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_temps(path: str | Path) -> list[Path]:
+    """Remove the temporary files and folders a killed run left beside ``path``; returns them.
+
+    Only names this module makes for ``path`` (``.NAME.PID.xxxx.part...``) whose process is gone.
+    """
+    path = Path(path)
+    pattern = re.compile(_TEMP_RE.format(name=re.escape(path.name)))
+    gone = []
+    if not path.parent.is_dir():
+        return gone
+    for p in path.parent.iterdir():
+        m = pattern.match(p.name)
+        if m and not _alive(int(m["pid"])):
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+            gone.append(p)
+    return gone
+
+
+def temp_path(path: str | Path, suffix: str | None = None, folder: bool = False) -> Path:
+    """Create and return a fresh temporary file (or folder) beside ``path``, with the user's
+    normal mode (not ``mkstemp``'s 0600), after removing leftovers of killed runs."""
+    path = Path(path)
+    remove_stale_temps(path)
+    prefix = f".{path.name}.{os.getpid()}."
+    sfx = ".part" + (path.suffix if suffix is None else suffix)
+    if folder:
+        name = tempfile.mkdtemp(prefix=prefix, suffix=sfx, dir=path.parent)
+    else:
+        fd, name = tempfile.mkstemp(prefix=prefix, suffix=sfx, dir=path.parent)
+        os.close(fd)
+    os.chmod(name, default_mode(folder))
+    return Path(name)
 
 
 def check_output_path(output: str | Path, overwrite: bool) -> Path:
@@ -40,15 +108,69 @@ def atomic_output(path: str | Path, suffix: str | None = None) -> Iterator[Path]
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix if suffix is None else suffix,
-                                dir=path.parent)
-    os.close(fd)
-    tmp = Path(name)
+    tmp = temp_path(path, suffix)
     try:
         yield tmp
+        if tmp.exists():
+            os.chmod(tmp, default_mode())  # writers that replace the file (h5py, GDAL) reset it
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+@contextmanager
+def temp_folder(path: str | Path) -> Iterator[Path]:
+    """A scratch folder beside ``path`` (removed when the block ends, or by the next run if killed)."""
+    tmp = temp_path(path, suffix="", folder=True)
+    try:
+        yield tmp
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def same_file(a: str | Path, b: str | Path) -> bool:
+    """Whether two paths name the same existing file (links and relative paths included)."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def check_not_input(output: str | Path, inputs: Iterable[str | Path]) -> None:
+    """Refuse an output that is one of the inputs (``-o INPUT --overwrite`` would destroy it)."""
+    for i in inputs:
+        if i is not None and (same_file(output, i) or Path(output).resolve() == Path(i).resolve()):
+            raise OutputError(f"output {output} is also an input: write it somewhere else")
+
+
+def check_output_dir(out_dir: str | Path, overwrite: bool) -> Path:
+    """Refuse an output folder that already holds files unless ``overwrite`` (same rule as files)."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"output folder is a file: {out}")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise OutputError(f"output folder is not empty: {out} (pass --overwrite to replace its files)")
+    return out
+
+
+def finite_json(value: Any) -> Any:
+    """``value`` with every NaN/inf float (numpy's too) made None, and numpy scalars made Python's."""
+    if isinstance(value, dict):
+        return {str(k): finite_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_json(v) for v in value]
+    if hasattr(value, "item") and hasattr(value, "dtype") and getattr(value, "ndim", 1) == 0:
+        value = value.item()
+    if hasattr(value, "tolist") and hasattr(value, "dtype"):
+        return finite_json(value.tolist())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def dumps_json(value: Any, **kwargs: Any) -> str:
+    """Strict JSON (RFC 8259): non-finite numbers become null, never ``NaN``."""
+    return json.dumps(finite_json(value), allow_nan=False, **kwargs)
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:

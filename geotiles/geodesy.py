@@ -8,7 +8,6 @@ exterior rings counter-clockwise (RFC 7946 section 3.1.6).
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from functools import lru_cache
 from pathlib import Path
@@ -100,8 +99,8 @@ def _signed_area(ring: Sequence[Sequence[float]]) -> float:
 
 def write_geojson(doc: dict, path: str | Path, overwrite: bool = False) -> Path:
     """Write a GeoJSON document atomically."""
-    from .files import atomic_write_text, check_output_path
+    from .files import atomic_write_text, check_output_path, dumps_json
 
     out = check_output_path(path, overwrite)
-    atomic_write_text(out, json.dumps(doc, indent=1) + "\n")
+    atomic_write_text(out, dumps_json(doc, indent=1) + "\n")
     return out

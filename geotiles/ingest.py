@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -33,8 +32,8 @@ from tqdm import tqdm
 
 from .areas import bbox_of, read_geojson_area
 from .downloader import DownloadOptions, TileDownloader, TileResult
-from .errors import InvalidParameter, TooManyTiles
-from .files import atomic_output, check_output_path
+from .errors import InvalidParameter, TilesFailed, TooManyTiles
+from .files import atomic_output, check_output_path, temp_folder
 from .geodesy import transformer
 from .gtiff import WRITE_ENV, check_compression, cog_options, rgb_profile
 from .maps import DistrictMap
@@ -125,6 +124,7 @@ class FetchPlan:
     gsd_m: float | None
     cog: bool
     compress: str
+    max_missing: float = 0.0
 
     @property
     def zoom(self) -> int:
@@ -152,7 +152,7 @@ def plan_fetch(
     provider: str | Provider, output: str | Path, *, bbox: tuple[float, float, float, float] | None = None,
     area: str | Path | BaseGeometry | None = None, zoom: int | None = None, gsd_m: float | None = None,
     crs: str | None = None, crop: bool = False, cog: bool = False, compress: str = "deflate",
-    max_tiles: int = DEFAULT_MAX_TILES, overwrite: bool = False,
+    max_tiles: int = DEFAULT_MAX_TILES, overwrite: bool = False, max_missing: float = 0.0,
 ) -> FetchPlan:
     """Check a fetch request (see :func:`fetch`) and work out its tiles and mosaic grid."""
     out = check_output_path(output, overwrite)
@@ -173,6 +173,9 @@ def plan_fetch(
     zoom = validate_zoom(zoom)
     if max_tiles < 1:
         raise InvalidParameter(f"max_tiles must be positive, got {max_tiles}")
+    if not 0.0 <= max_missing <= 1.0:
+        raise InvalidParameter(f"max_missing is a fraction of the tiles, 0 to 1, got {max_missing}")
+    out_crs = _parse_crs(crs) if crs else None
     trange = tile_range(box, zoom)
     if trange.count > max_tiles:
         raise TooManyTiles(
@@ -188,8 +191,20 @@ def plan_fetch(
         offset = (int(win.col_off), int(win.row_off))
         transform = transform @ Affine.translation(*offset)
         width, height = int(win.width), int(win.height)
-    return FetchPlan(prov, out, trange, box, geom, transform, width, height, offset,
-                     CRS.from_user_input(crs) if crs else None, gsd_m, cog, compress)
+    return FetchPlan(prov, out, trange, box, geom, transform, width, height, offset, out_crs, gsd_m, cog, compress,
+                     max_missing)
+
+
+def _parse_crs(crs: str) -> CRS:
+    from rasterio.errors import CRSError
+
+    try:
+        out = CRS.from_user_input(crs)
+    except (CRSError, ValueError, TypeError) as exc:
+        raise InvalidParameter(f"unknown CRS {crs!r}: give an EPSG code such as EPSG:32636 ({exc})") from None
+    if not (out.is_projected or out.is_geographic):
+        raise InvalidParameter(f"CRS {crs!r} is neither projected nor geographic")
+    return out
 
 
 def fetch(
@@ -205,6 +220,7 @@ def fetch(
     cog: bool = False,
     compress: str = "deflate",
     max_tiles: int = DEFAULT_MAX_TILES,
+    max_missing: float = 0.0,
     options: DownloadOptions | None = None,
     overwrite: bool = False,
     quiet: bool = True,
@@ -237,6 +253,10 @@ def fetch(
         One of :data:`geotiles.gtiff.COMPRESSIONS` (``deflate`` by default; ``jpeg`` is smallest, lossy).
     max_tiles:
         Refuse requests for more tiles than this.
+    max_missing:
+        The fraction of tiles that may fail for good (after the retries) and be masked; above
+        it :class:`~geotiles.errors.TilesFailed` is raised and ``output`` is left as it was.
+        Tiles the server says it has not (404, 204) are masked gaps, never failures.
 
     Returns
     -------
@@ -244,18 +264,19 @@ def fetch(
     """
     t_start = time.perf_counter()
     plan = plan_fetch(provider, output, bbox=bbox, area=area, zoom=zoom, gsd_m=gsd_m, crs=crs, crop=crop,
-                      cog=cog, compress=compress, max_tiles=max_tiles, overwrite=overwrite)
+                      cog=cog, compress=compress, max_tiles=max_tiles, overwrite=overwrite,
+                      max_missing=max_missing)
     if log and gsd_m is not None:
         log(f"resolution {gsd_m} m/px -> zoom {plan.zoom} ({plan.centre_gsd_m:.3f} m/px on the ground)")
     summary = FetchSummary(path=str(plan.output), provider=plan.provider.name, zoom=plan.zoom, crs="EPSG:3857",
                            width=plan.width, height=plan.height, transform=tuple(plan.transform)[:6],
                            gsd_m=plan.centre_gsd_m, tiles_requested=plan.tiles.count)
     warp = plan.crs is not None and plan.crs != WEB_MERCATOR
-    with rasterio.Env(**WRITE_ENV), atomic_output(plan.output) as final, \
-            tempfile.TemporaryDirectory(prefix=f".{plan.output.name}.", dir=plan.output.parent) as scratch:
+    with rasterio.Env(**WRITE_ENV), atomic_output(plan.output) as final, temp_folder(plan.output) as scratch:
         last = final if not (warp or plan.cog) else Path(scratch) / "mosaic.tif"
         with tqdm(total=plan.tiles.count, disable=quiet, file=sys.stderr, unit="tile", desc="tiles") as bar:
             _write_mosaic(plan, TileDownloader(plan.provider, options), last, summary, bar)
+        _check_failures(summary, plan.max_missing)
         if warp:
             dst = final if not plan.cog else Path(scratch) / "warped.tif"
             _reproject(last, dst, plan.crs, plan.gsd_m, plan.compress)  # type: ignore[arg-type]
@@ -269,6 +290,15 @@ def fetch(
                                  BIGTIFF="IF_SAFER", NUM_THREADS="ALL_CPUS", **cog_options(plan.compress))
     summary.seconds = time.perf_counter() - t_start
     return summary
+
+
+def _check_failures(summary: FetchSummary, max_missing: float) -> None:
+    failed, total = summary.tiles_failed, summary.tiles_requested
+    if failed and failed > max_missing * total:
+        why = summary.errors[0] if summary.errors else "unknown"
+        raise TilesFailed(
+            f"{failed} of {total} tiles failed after the retries (first: {why}); the output was not written: "
+            "retry later, raise --retries, or accept gaps with --allow-missing / --max-missing FRACTION")
 
 
 def _area_in_mercator(area: BaseGeometry) -> BaseGeometry:

@@ -14,6 +14,13 @@ Pixels outside the map are always invalid. Masks are never read through rasterio
 ``boundless`` path, which returns 1 rather than 255 for valid pixels of a map without
 a mask (it goes through a VRT).
 
+Maps of 8-bit bands are read as they are. Deeper maps are scaled to 8 bits once for the
+whole map, so every window of it agrees: 16- and 32-bit integers by a per-band linear
+stretch from the 0.5th to the 99.5th percentile of the valid pixels (taken from an
+overview, :data:`STRETCH_PERCENTILES`), floats holding reflectances 0-1 times 255, floats
+already within 0-255 as they are; any other float range, and other sample types, are
+refused with an error that says how to convert the map.
+
 Pixel positions are (col, row) in map pixels with the corner convention of the
 geotransform: pixel (0, 0)'s upper-left corner is at ``transform @ (0, 0)``.
 """
@@ -35,7 +42,7 @@ from affine import Affine
 from rasterio.enums import MaskFlags, Resampling
 from rasterio.windows import Window
 
-from .errors import RasterError
+from .errors import RasterError, first_line
 from .geodesy import from_lonlat, ground_m_per_px, polygon, to_lonlat
 
 #: How a GeoTIFF marks its invalid pixels.
@@ -44,6 +51,12 @@ RGB = (1, 2, 3)
 _EPS = 1e-6
 #: Map rows read at once when a whole-map mask is summarised, so memory stays bounded.
 _BAND_ROWS = 1024
+#: The percentiles of the valid pixels a deeper-than-8-bit integer band is stretched between.
+STRETCH_PERCENTILES = (0.5, 99.5)
+#: The longest side of the overview the stretch is computed from.
+_STATS_PX = 1024
+_INT_TYPES = ("uint16", "int16", "uint32", "int32")
+_FLOAT_TYPES = ("float32", "float64")
 
 
 @dataclass(frozen=True)
@@ -127,13 +140,21 @@ class DistrictMap:
             ds = rasterio.open(self.path)
         except rasterio.errors.RasterioIOError as exc:
             raise RasterError(f"cannot read {self.path} as a raster (corrupt or not a GeoTIFF): "
-                              f"{str(exc).splitlines()[0]}") from exc
+                              f"{first_line(exc)}") from exc
         if ds.crs is None or ds.transform == Affine.identity():
             ds.close()
             raise RasterError(f"{self.path} has no georeferencing: a CRS and a geotransform are required")
         if ds.count < 3:
             ds.close()
             raise RasterError(f"{self.path} has {ds.count} band(s): RGB maps are required")
+        if ds.width < 2 or ds.height < 2:
+            ds.close()
+            raise RasterError(f"{self.path} is {ds.width}x{ds.height} px: too small to be a map")
+        self.dtype: str = ds.dtypes[0]
+        if self.dtype != "uint8" and self.dtype not in _INT_TYPES + _FLOAT_TYPES:
+            ds.close()
+            raise RasterError(f"{self.path} has {self.dtype} samples: convert it to 8-bit RGB "
+                              "(gdal_translate -ot Byte -scale IN OUT)")
         self._ds = ds
         self.crs = ds.crs
         self.transform: Affine = ds.transform
@@ -149,6 +170,43 @@ class DistrictMap:
             self.mask_kind = "nodata"
         else:
             self.mask_kind = "none"
+        #: per band (offset, gain) taking samples to 0-255, or None for 8-bit maps
+        self.scaling: np.ndarray | None = None
+        if self.dtype != "uint8":
+            try:
+                self.scaling = self._scaling()
+            except BaseException:
+                ds.close()
+                raise
+
+    def _scaling(self) -> np.ndarray:
+        """(3, 2) offset and gain per band taking this map's samples to 0-255 (see the module)."""
+        k = max(self.width, self.height) / _STATS_PX
+        shape = (max(1, round(self.height / max(k, 1))), max(1, round(self.width / max(k, 1))))
+        with self._reading():
+            data = self._ds.read(RGB, out_shape=(3, *shape), resampling=Resampling.nearest).astype(np.float64)
+        valid = self._mask(Window(0, 0, self.width, self.height), shape) & np.isfinite(data).all(axis=0)
+        if not valid.any():
+            raise RasterError(f"{self.path} holds no valid pixel")
+        v = data[:, valid]
+        if self.dtype in _FLOAT_TYPES:
+            lo, hi = float(v.min()), float(v.max())
+            if lo >= 0 and hi <= 1.0:
+                return np.tile([0.0, 255.0], (3, 1))
+            if lo >= 0 and hi <= 255.0:
+                return np.tile([0.0, 1.0], (3, 1))
+            raise RasterError(f"{self.path} holds floats from {lo:g} to {hi:g}, neither reflectances (0-1) nor "
+                              "8-bit levels (0-255): scale it to 8-bit RGB (gdal_translate -ot Byte -scale IN OUT)")
+        lo, hi = np.percentile(v, STRETCH_PERCENTILES, axis=1)
+        gain = 255.0 / np.maximum(hi - lo, 1e-9)
+        return np.stack([lo, gain], axis=1)
+
+    def _to_8bit(self, data: np.ndarray) -> np.ndarray:
+        if self.scaling is None:
+            return data
+        lo, gain = self.scaling[:, 0, None, None], self.scaling[:, 1, None, None]
+        out = (np.nan_to_num(data.astype(np.float64), nan=0.0) - lo) * gain
+        return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
     # -- context ----------------------------------------------------------------
     def close(self) -> None:
@@ -231,7 +289,7 @@ class DistrictMap:
         try:
             yield
         except rasterio.errors.RasterioError as exc:
-            raise RasterError(f"cannot read {self.path} (corrupt or truncated?): {str(exc).splitlines()[0]}") from exc
+            raise RasterError(f"cannot read {self.path} (corrupt or truncated?): {first_line(exc)}") from exc
 
     def _mask(self, src: Window, shape: tuple[int, int], strict: bool = False) -> np.ndarray:
         """Validity of ``src`` resampled to ``shape``: an output pixel is valid where its nearest
@@ -278,7 +336,8 @@ class DistrictMap:
         src, rows, cols = part
         shape = (rows.stop - rows.start, cols.stop - cols.start)
         with self._reading():
-            rgb[:, rows, cols] = self._ds.read(RGB, window=src, out_shape=(3, *shape), resampling=resampling)
+            rgb[:, rows, cols] = self._to_8bit(self._ds.read(RGB, window=src, out_shape=(3, *shape),
+                                                             resampling=resampling))
         valid[rows, cols] = self._mask(src, shape, strict_mask)
         return rgb, valid
 

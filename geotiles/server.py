@@ -21,7 +21,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import mercantile
 
-from .errors import InvalidZoom
+from .errors import InvalidZoom, ServerError
 from .imaging import sniff
 from .tilemath import MAX_ZOOM, quadkey_to_tile
 
@@ -103,8 +103,10 @@ class _Handler(BaseHTTPRequestHandler):
             self._send(body.status, body.body, body.headers)
         elif body is None:
             self._send(404, b"no tile here", {"Content-Type": "text/plain"})
+        elif sniff(body) not in _CONTENT_TYPES:  # a file that is no image is no tile
+            self._send(404, b"not an image", {"Content-Type": "text/plain"})
         else:
-            ctype = _CONTENT_TYPES.get(sniff(body) or "", "application/octet-stream")
+            ctype = _CONTENT_TYPES[sniff(body)]
             self._send(200, body, {"Content-Type": ctype, "Cache-Control": "max-age=3600"})
 
     do_HEAD = do_GET
@@ -134,7 +136,11 @@ class TileServer:
     """
 
     def __init__(self, source: ServedSource, host: str = "127.0.0.1", port: int = 0, verbose: bool = False) -> None:
-        self._httpd = _TileHTTPServer((host, port), source, verbose)
+        try:
+            self._httpd = _TileHTTPServer((host, port), source, verbose)
+        except (OSError, OverflowError) as exc:
+            raise ServerError(f"cannot listen on {host}:{port}: {exc.strerror or exc} (pick another --port, or 0 for "
+                              "any free one; --host must be an address of this machine)") from None
         self._thread: threading.Thread | None = None
 
     @property

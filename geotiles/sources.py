@@ -27,18 +27,22 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".tif", ".tiff")
 
 def directory_source(root: str | Path) -> TileSource:
     """Tiles of a local pyramid ``ROOT/{z}/{x}/{y}.*`` (any image extension; the last one found
-    is tried first next time)."""
+    is tried first next time). A link that leads out of ``ROOT`` is no tile."""
     root = Path(root)
     if not root.is_dir():
         raise ProviderError(f"tile directory does not exist: {root}")
+    real_root = root.resolve()
     suffixes = list(IMAGE_SUFFIXES)
 
     def source(tile: mercantile.Tile) -> bytes | None:
         base = root / str(tile.z) / str(tile.x) / str(tile.y)
         for i, ext in enumerate(suffixes):
+            path = base.with_suffix(ext)
             try:
-                data = base.with_suffix(ext).read_bytes()
-            except (FileNotFoundError, NotADirectoryError):
+                if not path.resolve().is_relative_to(real_root):
+                    continue
+                data = path.read_bytes()
+            except (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError):
                 continue
             if i:  # most pyramids use one extension: try it first next time
                 suffixes.insert(0, suffixes.pop(i))

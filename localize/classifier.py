@@ -21,7 +21,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from geotiles.files import atomic_output, atomic_write_text
+from geotiles.errors import first_line
+from geotiles.files import atomic_output, atomic_write_text, dumps_json
 
 from .backbones import Backbone, check_compatible, load_backbone, tensor_digest
 from .errors import ModelError
@@ -33,10 +34,25 @@ def relabel(y: np.ndarray, names: Sequence[str], classes: Sequence[str]) -> np.n
 
 
 def _cache_path(patches: Path, backbone: Backbone, tap: str, view: int, seed: int, pooled: bool) -> Path:
+    """One cache file per patch file and way of computing: a rebuilt patch file replaces its
+    cache rather than adding one (the patch file's identity is kept inside, see :func:`_source_id`)."""
+    key = f"{json.dumps(backbone.describe(), sort_keys=True)}|{tap}|{view}|{seed}|{'pooled' if pooled else 'maps'}"
+    for old in patches.parent.glob(f".{patches.stem}.feat-*.npy"):  # the older, one-per-version caches
+        old.unlink(missing_ok=True)
+    return patches.parent / f".{patches.stem}.feat-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
+
+
+def _source_id(patches: Path) -> str:
     st = patches.stat()
-    key = (f"{patches.resolve()}|{st.st_size}|{st.st_mtime_ns}|{json.dumps(backbone.describe(), sort_keys=True)}"
-           f"|{tap}|{view}|{seed}|{'pooled' if pooled else 'maps'}")
-    return patches.parent / f".{patches.stem}.feat-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npy"
+    return f"{patches.resolve()}|{st.st_size}|{st.st_mtime_ns}"
+
+
+def _load_cache(path: Path, source: str) -> np.ndarray | None:
+    try:
+        with np.load(path) as z:
+            return z["feats"] if str(z["source"]) == source else None
+    except (OSError, ValueError, KeyError, EOFError):
+        return None
 
 
 @torch.no_grad()
@@ -62,9 +78,9 @@ def backbone_features(backbone: Backbone, patches: str | Path | Sequence[str | P
     tap = tap or backbone.default_tap
     full = PatchDataset(patches, transform=Augment(seed=seed, epoch=view) if view else None)
     path = _cache_path(patches, backbone, tap, view, seed, pooled)
-    if cache and path.is_file():
-        feats = np.load(path)
-    else:
+    source = _source_id(patches)
+    feats = _load_cache(path, source) if cache and path.is_file() else None
+    if feats is None:
         out = []
         for i in range(0, len(full), batch):
             imgs = torch.stack([full[j]["image"] for j in range(i, min(i + batch, len(full)))])
@@ -75,7 +91,7 @@ def backbone_features(backbone: Backbone, patches: str | Path | Sequence[str | P
         feats = np.concatenate(out)
         if cache:
             with atomic_output(path) as tmp:
-                np.save(tmp, feats)
+                np.savez(tmp, feats=feats, source=np.array(source))
     labels = full.labels
     if split is not None:
         sel = PatchDataset(patches, split=split)
@@ -123,7 +139,7 @@ class DistrictClassifier:
         state.update({f"backbone.{k}": v for k, v in (self.tuned or {}).items()})
         with atomic_output(path) as tmp:
             torch.save(state, tmp)
-        atomic_write_text(path.with_suffix(".json"), json.dumps(self.meta, indent=2) + "\n")
+        atomic_write_text(path.with_suffix(".json"), dumps_json(self.meta, indent=2) + "\n")
 
     @classmethod
     def load(cls, path: str | Path) -> DistrictClassifier:
@@ -138,7 +154,7 @@ class DistrictClassifier:
             head = DistrictHead(int(meta["channels"]), len(meta["classes"]))
             head.load_state_dict({k: v for k, v in state.items() if not k.startswith("backbone.")})
         except Exception as exc:  # torch.load raises many types for a damaged file
-            raise ModelError(f"{path} is not a district classifier: {str(exc).splitlines()[0]}") from exc
+            raise ModelError(f"{path} is not a district classifier: {first_line(exc)}") from exc
         head.eval()
         return cls(head, meta, tuned or None)
 

@@ -9,7 +9,6 @@ Reported per district: mean, median and 90th-percentile error (m), recall within
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable, Iterator, Sequence
 import math
@@ -21,7 +20,7 @@ import numpy as np
 from affine import Affine
 from rasterio.windows import Window
 
-from geotiles.files import atomic_output, atomic_write_text
+from geotiles.files import atomic_output, atomic_write_text, dumps_json
 from geotiles.geodesy import feature_collection, geodesic_m, write_geojson
 from geotiles.maps import DistrictMap, Georef
 from geotiles.samplers import RandomSampler
@@ -312,5 +311,5 @@ def write_evaluation(r: dict, path: str | Path) -> Path:
     write_geojson(r["positions"], path.with_name("positions.geojson"), overwrite=True)
     atomic_write_text(path.with_suffix(".md"), markdown_table(res, f"{res['store']['tap']}, {res['store']['window_px']} px"))
     plot_errors(res, path.with_suffix(".png"))
-    atomic_write_text(path, json.dumps(res, indent=2) + "\n")
+    atomic_write_text(path, dumps_json(res, indent=2) + "\n")
     return path

@@ -37,7 +37,7 @@ import h5py
 import numpy as np
 from affine import Affine
 
-from geotiles.errors import InvalidParameter
+from geotiles.errors import InvalidParameter, first_line
 from geotiles.files import atomic_output, check_output_path
 from geotiles.maps import DistrictMap, Georef
 from geotiles.samplers import MIN_WINDOW_PX
@@ -355,7 +355,7 @@ class FeatureStore:
         except StoreError:
             raise
         except (OSError, KeyError, ValueError, TypeError) as exc:
-            raise StoreError(f"{self.path} is corrupt or truncated: {str(exc).splitlines()[0]}") from exc
+            raise StoreError(f"{self.path} is corrupt or truncated: {first_line(exc)}") from exc
         if len({len(self.descriptors), len(self.cells), len(self.x)}) != 1:
             raise StoreError(f"{self.path} is inconsistent: datasets of different lengths")
         self.backbone = json.loads(self.meta["backbone"])

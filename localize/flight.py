@@ -29,7 +29,6 @@ import itertools
 import json
 import math
 import shutil
-import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -37,7 +36,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from geotiles.files import atomic_write_text
+from geotiles.files import atomic_write_text, dumps_json, temp_path
 from geotiles.geodesy import GEOD, feature_collection, from_lonlat, point_feature
 from geotiles.maps import DistrictMap
 
@@ -422,7 +421,7 @@ def fly(plan: FlightPlan, maps: dict[str, DistrictMap], out_dir: str | Path, *, 
     if not any(p.district for p in poses):
         raise FlightError("the path passes over no district of the catalog: draw it over the query maps")
     readings = plan.readings(poses)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    tmp = temp_path(out, suffix="", folder=True)
     try:
         (tmp / FRAMES_DIR).mkdir()
         covered = 0
@@ -441,7 +440,7 @@ def fly(plan: FlightPlan, maps: dict[str, DistrictMap], out_dir: str | Path, *, 
         doc = {"path": [list(p) for p in plan.path], "frames": len(poses), "speed_mps": plan.speed,
                "rate_hz": plan.rate_hz, "camera": asdict(plan.camera), "faults": asdict(plan.faults),
                "seed": plan.seed, "length_m": path_length_m(plan.path)}
-        atomic_write_text(tmp / FLIGHT_FILE, json.dumps(doc, indent=2) + "\n")
+        atomic_write_text(tmp / FLIGHT_FILE, dumps_json(doc, indent=2) + "\n")
         if out.exists():
             shutil.rmtree(out)
         tmp.rename(out)
@@ -468,7 +467,7 @@ def _write_poses(path: Path, poses: list[FramePose], plan: FlightPlan) -> None:
     feats += [point_feature(p.lon, p.lat, {"frame": p.index, "image": p.image, "time_s": p.time_s,
                                            "altitude_m": p.altitude_m, "heading_deg": p.heading_deg,
                                            "district": p.district}) for p in poses]
-    atomic_write_text(path, json.dumps(feature_collection(feats)) + "\n")
+    atomic_write_text(path, dumps_json(feature_collection(feats)) + "\n")
 
 
 @dataclass(frozen=True)

@@ -8,12 +8,11 @@ provider, test on the other); a classifier is trained and tested; the results go
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from geotiles.files import atomic_output, atomic_write_text
+from geotiles.files import atomic_output, atomic_write_text, dumps_json
 
 from .backbones import Backbone
 from .classifier import evaluate_classifier, train_classifier
@@ -47,7 +46,7 @@ def sweep(reference_maps: Sequence[str | Path], query_maps: Sequence[str | Path]
             log(f"window {w} px: {m['accuracy']:.1%} on {te.patches} query patches ({rows[-1]['seconds']} s)")
     result = {"backbone": backbone.describe(), "fine_tuned": fine_tune, "views": views, "seed": seed,
               "protocol": "train on the reference maps, test on jittered windows of the query maps", "rows": rows}
-    atomic_write_text(out / "sweep.json", json.dumps(result, indent=2) + "\n")
+    atomic_write_text(out / "sweep.json", dumps_json(result, indent=2) + "\n")
     plot_sweep([result], out / "sweep.png")
     return result
 

@@ -12,13 +12,12 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 
-from geotiles.files import atomic_output, atomic_write_text
+from geotiles.files import atomic_output, atomic_write_text, dumps_json
 from geotiles.geodesy import feature_collection, from_lonlat, point_feature
 from geotiles.maps import DistrictMap
 
@@ -144,22 +143,13 @@ def write_track(frames: list[FrameTrack], summary: TrackSummary, output: str | P
     stem = out.with_suffix("")
     paths = [out, stem.with_suffix(".csv"), Path(f"{stem}-errors.png"), Path(f"{stem}-map.png"),
              Path(f"{stem}-summary.json")]
-    atomic_write_text(paths[0], json.dumps(_finite(track_geojson(frames)), allow_nan=False) + "\n")
+    atomic_write_text(paths[0], dumps_json(track_geojson(frames)) + "\n")
     atomic_write_text(paths[1], track_csv(frames))
     e = summary.error_m
     title = (f"{summary.frames} frames, district accuracy {summary.district_accuracy:.1%}, median "
              f"{e['median']:.1f} m" if e and summary.district_accuracy is not None else f"{summary.frames} frames")
     plot_errors(frames, paths[2], title)
     plot_map(frames, maps, paths[3], title)
-    atomic_write_text(paths[4], json.dumps(_finite(summary.to_dict()), indent=2, allow_nan=False) + "\n")
+    atomic_write_text(paths[4], dumps_json(summary.to_dict(), indent=2) + "\n")
     return paths
 
-
-def _finite(v):
-    if isinstance(v, float):
-        return v if np.isfinite(v) else None
-    if isinstance(v, dict):
-        return {k: _finite(x) for k, x in v.items()}
-    if isinstance(v, list):
-        return [_finite(x) for x in v]
-    return v

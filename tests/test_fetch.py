@@ -105,7 +105,8 @@ def test_cache_makes_rerun_free_and_resumes_after_interrupt(tmp_path, serve):
 def test_truncated_body_is_never_cached(tmp_path, serve):
     good = lambda t: encode_png(pattern_rgb(t))  # noqa: E731
     srv = serve(lambda t: good(t)[:300])
-    s = fetch(srv.template(), tmp_path / "t.tif", bbox=BBOX, zoom=ZOOM, options=opts(tmp_path, retries=1))
+    s = fetch(srv.template(), tmp_path / "t.tif", bbox=BBOX, zoom=ZOOM, options=opts(tmp_path, retries=1),
+              max_missing=1.0)
     assert s.tiles_failed == s.tiles_requested and s.errors
     assert not list((tmp_path / "cache").rglob("*.tile"))
     srv2 = serve(good)

@@ -3,12 +3,14 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import click
 
+from geotiles.files import dumps_json
+
 from .options import (
+    FiniteFloat,
     catalog_option,
     out_dir_option,
     output_option,
@@ -24,16 +26,16 @@ from .options import (
 @click.option("--path", "path_file", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="GeoJSON LineString (lon/lat) to fly along.")
 @click.option("--random", "random_path", is_flag=True, help="Fly a random path through up to three districts.")
-@click.option("--altitude", type=click.FloatRange(min=0, min_open=True), default=333.0, show_default=True,
+@click.option("--altitude", type=FiniteFloat(min=0, min_open=True), default=333.0, show_default=True,
               help="Height above the ground, m.")
-@click.option("--fov", type=click.FloatRange(0, 180, min_open=True, max_open=True), default=94.0, show_default=True,
+@click.option("--fov", type=FiniteFloat(0, 180, min_open=True, max_open=True), default=94.0, show_default=True,
               help="Field of view across the frame, degrees.")
 @click.option("--frame-px", "size_px", type=click.IntRange(64, 4096), default=640, show_default=True,
               help="Frame edge, px.")
 @click.option("--frames", type=click.IntRange(2, 100_000), required=True, help="Frames to take.")
-@click.option("--speed", type=click.FloatRange(min=0, min_open=True), default=None,
+@click.option("--speed", type=FiniteFloat(min=0, min_open=True), default=None,
               help="Ground speed, m/s [default: the frames spread over the whole path].")
-@click.option("--rate", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
+@click.option("--rate", type=FiniteFloat(min=0, min_open=True), default=1.0, show_default=True,
               help="Frames per second.")
 @click.option("--no-faults", is_flag=True, help="A perfect flight: no compass, altimeter, tilt, blur or exposure "
               "faults.")
@@ -73,9 +75,9 @@ def fly_cmd(root, path_file, random_path, altitude, fov, size_px, frames, speed,
 @catalog_option
 @click.option("--refine", is_flag=True, help="Metre level: end each search with the fine stage (block2 maps "
               "of the reference map) [default: the block3 registration only].")
-@click.option("--heading-tolerance", "heading_tolerance_deg", type=click.FloatRange(0, 180), default=10.0,
+@click.option("--heading-tolerance", "heading_tolerance_deg", type=FiniteFloat(0, 180), default=10.0,
               show_default=True, help="Compass error searched when lost, degrees.")
-@click.option("--min-confidence", type=click.FloatRange(0, 1), default=0.5, show_default=True,
+@click.option("--min-confidence", type=FiniteFloat(0, 1), default=0.5, show_default=True,
               help="An answer counts as a fix at or above this confidence.")
 @click.option("--single-frame", is_flag=True, help="Also localize every frame on its own, to compare "
               "(about doubles the time).")
@@ -117,7 +119,7 @@ def track_cmd(flight_dir, root, refine, heading_tolerance_deg, min_confidence, s
         frames = track_flight(flight, loc, opts, progress=progress_printer(quiet))
     summary = summarize(frames)
     write_track(frames, summary, output, reference_maps(cat))
-    click.echo(json.dumps({k: v for k, v in summary.to_dict().items()
+    click.echo(dumps_json({k: v for k, v in summary.to_dict().items()
                            if k in ("frames", "tracked", "fixes", "converged_at", "district_accuracy", "error_m",
                                     "single_error_m", "seconds_per_frame")}))
 

@@ -3,15 +3,16 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import click
 
+from geotiles.files import dumps_json
 from geotiles.samplers import MIN_WINDOW_PX
 from localize.registry import TAPS
 
 from .options import (
+    FiniteFloat,
     backbone_option,
     catalog_option,
     existing_file,
@@ -41,7 +42,7 @@ model_option = click.option("--model", "model_path", required=True, type=click.P
 @click.option("--tap", type=click.Choice(TAPS), default=None, help="Backbone layer to pool [default: the last one].")
 @views_option
 @click.option("--epochs", type=click.IntRange(1), default=300, show_default=True)
-@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=1e-2, show_default=True)
+@click.option("--lr", type=FiniteFloat(min=0, min_open=True), default=1e-2, show_default=True)
 @fine_tune_option
 @click.option("--tune-epochs", type=click.IntRange(1), default=6, show_default=True)
 @seed_option
@@ -50,16 +51,17 @@ model_option = click.option("--model", "model_path", required=True, type=click.P
 def train_cmd(train_path, val_path, output, backbone, weights, tap, views, epochs, lr, fine_tune, tune_epochs, seed,
               overwrite, quiet):
     """Train a district classifier (frozen backbone, pooled features, dense layer, Adam)."""
-    from geotiles.files import check_output_path
+    from geotiles.files import check_not_input, check_output_path
     from localize.backbones import load_backbone
     from localize.classifier import train_classifier
 
     check_output_path(output, overwrite)
+    check_not_input(output, [train_path, val_path])
     b = load_backbone(backbone, weights)
     clf, hist = train_classifier(b, train_path, val_path, tap=tap, views=views, epochs=epochs, lr=lr, seed=seed,
                                  fine_tune=fine_tune, tune_epochs=tune_epochs, progress=progress_printer(quiet))
     clf.save(output)
-    click.echo(json.dumps({"model": str(output), "train_accuracy": hist["train_accuracy"],
+    click.echo(dumps_json({"model": str(output), "train_accuracy": hist["train_accuracy"],
                            "val_accuracy": hist.get("val_accuracy"),
                            **({"tuned_val_accuracy": hist.get("tuned_val_accuracy")} if fine_tune else {})}))
 
@@ -69,18 +71,21 @@ def train_cmd(train_path, val_path, output, backbone, weights, tap, views, epoch
 @click.option("--patches", required=True, type=existing_file())
 @click.option("--out-dir", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Also write metrics.json and confusion.png here.")
+@overwrite_option
 @quiet_option
-def evaluate_cmd(model_path, patches, out_dir, quiet):
+def evaluate_cmd(model_path, patches, out_dir, overwrite, quiet):
     """Accuracy, per-district precision and recall, and the confusion matrix on test patches."""
-    from geotiles.files import atomic_write_text
+    from geotiles.files import atomic_write_text, check_output_dir
     from localize.classifier import DistrictClassifier, evaluate_classifier, plot_confusion
 
+    if out_dir:
+        check_output_dir(out_dir, overwrite)
     clf = DistrictClassifier.load(model_path)
     m = evaluate_classifier(clf, patches, progress=progress_printer(quiet))
     if out_dir:
-        atomic_write_text(out_dir / "metrics.json", json.dumps(m, indent=2) + "\n")
+        atomic_write_text(out_dir / "metrics.json", dumps_json(m, indent=2) + "\n")
         plot_confusion(m, out_dir / "confusion.png")
-    click.echo(json.dumps({"accuracy": m["accuracy"],
+    click.echo(dumps_json({"accuracy": m["accuracy"],
                            "patches": int(sum(v["support"] for v in m["per_district"].values())),
                            "per_district": {k: v["recall"] for k, v in m["per_district"].items()}}))
 
@@ -98,7 +103,7 @@ def classify_cmd(model_path, images):
     for p in images:
         prob = clf.predict_image(read_image(p), b)
         k = int(prob.argmax())
-        click.echo(json.dumps({"image": str(p), "district": clf.classes[k], "probability": float(prob[k]),
+        click.echo(dumps_json({"image": str(p), "district": clf.classes[k], "probability": float(prob[k]),
                                "probabilities": dict(zip(clf.classes, map(float, prob)))}))
 
 
@@ -124,16 +129,19 @@ def _windows(ctx, param, value: str) -> list[int]:
 @views_option
 @fine_tune_option
 @seed_option
+@overwrite_option
 @quiet_option
 def sweep_cmd(root, windows, out_dir, backbone, weights, train_per_district, test_per_district, views, fine_tune,
-              seed, quiet):
+              seed, overwrite, quiet):
     """One district classifier per window size: accuracy against window (the paper's Fig. 3)."""
+    from geotiles.files import check_output_dir
     from localize.backbones import load_backbone
     from localize.sweep import sweep
 
     from ..errors import CatalogError
     from ..store import DistrictCatalog
 
+    check_output_dir(out_dir, overwrite)
     ds = DistrictCatalog.open(root).districts()
     missing = [d.slug for d in ds if not {"reference-map", "query-map"} <= set(d.artefacts)]
     if missing:
@@ -143,7 +151,7 @@ def sweep_cmd(root, windows, out_dir, backbone, weights, train_per_district, tes
               [d.slug for d in ds], windows, out_dir, load_backbone(backbone, weights),
               train_per_district=train_per_district, test_per_district=test_per_district, views=views, seed=seed,
               fine_tune=fine_tune, log=None if quiet else (lambda m: click.echo(m, err=True)))
-    click.echo(json.dumps({"out_dir": str(out_dir), "accuracy": {row["window_px"]: row["accuracy"] for row in r["rows"]}}))
+    click.echo(dumps_json({"out_dir": str(out_dir), "accuracy": {row["window_px"]: row["accuracy"] for row in r["rows"]}}))
 
 
 COMMANDS = (train_cmd, evaluate_cmd, classify_cmd, sweep_cmd)

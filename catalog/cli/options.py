@@ -19,12 +19,30 @@ from pathlib import Path
 
 import click
 
-from geotiles.errors import DusError
+from geotiles.errors import DusError, first_line
 from geotiles.samplers import MIN_WINDOW_PX
 from localize.registry import BACKBONES, DEFAULT_BACKBONE, WEIGHTS
 
 #: The type of every window option: at least the one minimum all stages accept.
 WINDOW_PX = click.IntRange(min=MIN_WINDOW_PX)
+
+
+class FiniteFloat(click.FloatRange):
+    """A float option that refuses NaN and infinities (``click.FloatRange`` lets NaN through)."""
+
+    name = "float"
+
+    def convert(self, value, param, ctx):
+        import math
+
+        v = click.FLOAT.convert(value, param, ctx)
+        if not math.isfinite(v):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        return super().convert(v, param, ctx)
+
+
+#: Any finite float.
+FINITE = FiniteFloat()
 
 
 def run_cli(group: click.Group, args: Sequence[str] | None = None, prog_name: str = "dus") -> int:
@@ -44,8 +62,7 @@ def run_cli(group: click.Group, args: Sequence[str] | None = None, prog_name: st
         click.echo(f"{prog_name}: error: {exc.format_message()}{hint}", err=True)
         return 2
     except DusError as exc:
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        click.echo(f"{prog_name}: error: {type(exc).__name__}: {msg}", err=True)
+        click.echo(f"{prog_name}: error: {type(exc).__name__}: {first_line(exc)}", err=True)
         return 2
     return 0
 
@@ -70,7 +87,8 @@ def logger(quiet: bool) -> Callable[[str], None] | None:
 # -- files and folders ----------------------------------------------------------------
 
 quiet_option = click.option("-q", "--quiet", is_flag=True, help="No progress output.")
-overwrite_option = click.option("--overwrite", is_flag=True, help="Replace an existing output file.")
+overwrite_option = click.option("--overwrite", is_flag=True,
+                                help="Replace an existing output file (or the files of an output folder).")
 json_option = click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 output_option = click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path),
                              help="Output file.")
@@ -106,9 +124,9 @@ weights_option = click.option(
 
 download_options = _stack(
     click.option("--workers", type=click.IntRange(1, 64), default=8, show_default=True, help="Concurrent downloads."),
-    click.option("--rate", type=click.FloatRange(min=0, min_open=True), default=None,
+    click.option("--rate", type=FiniteFloat(min=0, min_open=True), default=None,
                  help="At most this many requests per second."),
-    click.option("--timeout", type=click.FloatRange(min=0, min_open=True), default=15.0, show_default=True,
+    click.option("--timeout", type=FiniteFloat(min=0, min_open=True), default=15.0, show_default=True,
                  help="Seconds per request."),
     click.option("--retries", type=click.IntRange(0, 20), default=4, show_default=True,
                  help="Retries on 429/5xx/time-outs, with exponential backoff and jitter."),

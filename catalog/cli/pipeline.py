@@ -3,16 +3,16 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import click
 
+from geotiles.files import dumps_json
 from localize.registry import FAST_BACKBONE
 
 from ..build import STAGES
 from ..presets import PRESETS
-from .options import backbone_option, catalog_option, out_dir_option, quiet_option
+from .options import FINITE, backbone_option, catalog_option, out_dir_option, quiet_option
 from .tiles import district_size_option, full_option
 
 jobs_option = click.option("--jobs", "-j", type=click.IntRange(1, 32), default=2, show_default=True,
@@ -55,14 +55,14 @@ def catalog_show(slug, root):
     """A district as JSON."""
     from ..store import DistrictCatalog, check_slug
 
-    click.echo(json.dumps(DistrictCatalog.open(root).district(check_slug(slug)).to_dict(), indent=2))
+    click.echo(dumps_json(DistrictCatalog.open(root).district(check_slug(slug)).to_dict(), indent=2))
 
 
 @catalog_group.command("add")
 @click.argument("slug")
 @catalog_option
 @click.option("--name", default=None, help="Display name [default: the slug].")
-@click.option("--bbox", nargs=4, type=float, default=None, metavar="WEST SOUTH EAST NORTH")
+@click.option("--bbox", nargs=4, type=FINITE, default=None, metavar="WEST SOUTH EAST NORTH")
 @click.option("--geojson", type=click.Path(path_type=Path), default=None, help="RFC 7946 polygon file.")
 @click.option("--reference", "reference", required=True,
               help="Provider of the on-board map, or a local GeoTIFF (copied into the catalog).")
@@ -105,18 +105,21 @@ def catalog_add(slug, root, name, bbox, geojson, reference, query, zoom):
 @click.option("--district", "districts", multiple=True, help="Only these districts (repeatable).")
 @jobs_option
 @backbone_option(help="Backbone of the classifier stage.")
+@click.option("--verify", is_flag=True,
+              help="Hash every recorded file (sha256) instead of trusting unchanged size and modification time.")
 @quiet_option
-def build_cmd(root, stages, districts, jobs, backbone, quiet):
+def build_cmd(root, stages, districts, jobs, backbone, verify, quiet):
     """Build every stage for every district of the catalog (skips what is up to date)."""
     from ..build import build
 
     rep = build(root, stages=list(stages) or None, districts=list(districts) or None, jobs=jobs, quiet=True,
-                backbone=backbone, log=None if quiet else (lambda m: click.echo(m, err=True)))
+                backbone=backbone, verify=verify, log=None if quiet else (lambda m: click.echo(m, err=True)))
     click.echo(rep.line())
 
 
 @click.command("demo")
-@out_dir_option("Report folder (its catalog is made anew).", default=Path("demo-out"))
+@out_dir_option("Report folder: new, empty, or an earlier demo's (only the demo's own files are replaced).",
+                default=Path("demo-out"))
 @district_size_option
 @jobs_option
 @backbone_option(default=FAST_BACKBONE, help="Classifier backbone (vgg16 is the paper's; about 2 minutes more).")

@@ -3,15 +3,17 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import click
 
+from geotiles.files import dumps_json
 from localize.registry import DESCRIPTORS, FAISS_KINDS, ROTATE_MODES, STORE_LAYERS, STORE_MODES
 
 from .options import (
+    FINITE,
     WINDOW_PX,
+    FiniteFloat,
     backbone_option,
     existing_file,
     out_dir_option,
@@ -54,11 +56,12 @@ classifier_option = click.option("--model", "model_path", type=click.Path(dir_ok
 def index_cmd(map_path, output, window, stride, tap, mode, descriptor, dims, faiss_index, district, backbone, weights,
               overwrite, quiet):
     """Build a feature store of every window of a district MAP (GeoTIFF)."""
-    from geotiles.files import check_output_path
+    from geotiles.files import check_not_input, check_output_path
     from localize.backbones import load_backbone
     from localize.featurestore import build_store
 
     check_output_path(output, overwrite)
+    check_not_input(output, [map_path])
     b = load_backbone(backbone, weights)
     s = build_store(map_path, output, b, tap=tap, window=window, stride=stride, mode=mode, descriptor=descriptor,
                     dims=dims, faiss_index=faiss_index, district=district, overwrite=overwrite,
@@ -67,7 +70,7 @@ def index_cmd(map_path, output, window, stride, tap, mode, descriptor, dims, fai
 
 
 heading_tolerance_option = click.option(
-    "--heading-tolerance", "heading_tolerance_deg", type=click.FloatRange(0, 180), default=None,
+    "--heading-tolerance", "heading_tolerance_deg", type=FiniteFloat(0, 180), default=None,
     help="The heading is known within +- this many degrees: rotations within it are searched, and the "
          "rest estimated [locate: 0, exact; evaluate-retrieval: 15].")
 
@@ -79,15 +82,15 @@ heading_tolerance_option = click.option(
 @click.option("--cameras", "camera_table", type=existing_file(), default=None,
               help="CSV of per-image readings: an image column and any of heading, altitude, fov, gsd; its "
                    "images are located too.")
-@click.option("--gsd", "gsd_m", type=click.FloatRange(min=0, min_open=True), default=None,
+@click.option("--gsd", "gsd_m", type=FiniteFloat(min=0, min_open=True), default=None,
               help="Ground metres per image pixel [default: a GeoTIFF's own, or from altitude and field of view].")
-@click.option("--altitude", type=click.FloatRange(min=0, min_open=True), default=None, help="Height above ground, m.")
-@click.option("--fov", type=click.FloatRange(0, 180, min_open=True, max_open=True), default=None,
+@click.option("--altitude", type=FiniteFloat(min=0, min_open=True), default=None, help="Height above ground, m.")
+@click.option("--fov", type=FiniteFloat(0, 180, min_open=True, max_open=True), default=None,
               help="Horizontal field of view, degrees.")
-@click.option("--heading", type=float, default=None, help="Where the images' top points, degrees clockwise from "
+@click.option("--heading", type=FINITE, default=None, help="Where the images' top points, degrees clockwise from "
               "north [default: the images' own or the table's, else unknown: the whole circle is searched].")
 @heading_tolerance_option
-@click.option("--scale-tolerance", type=click.FloatRange(0, 0.5, max_open=True), default=0.0, show_default=True,
+@click.option("--scale-tolerance", type=FiniteFloat(0, 0.5, max_open=True), default=0.0, show_default=True,
               help="The GSD (or altitude) is known within this fraction: scales within it are searched, the rest "
                    "estimated.")
 @click.option("--no-metadata", is_flag=True, help="Ignore the images' own EXIF and XMP readings.")
@@ -105,7 +108,7 @@ def locate_cmd(stores, model_path, images, camera_table, gsd_m, altitude, fov, h
     What is known of each image comes from its own metadata (EXIF focal length; DJI XMP yaw and
     relative altitude), then the --cameras table, then the options, each overriding the one before.
     """
-    from geotiles.files import check_output_path
+    from geotiles.files import check_not_input, check_output_path
     from geotiles.geodesy import feature_collection, polygon_feature, write_geojson
     from localize.backbones import load_backbone
     from localize.classifier import DistrictClassifier
@@ -118,6 +121,7 @@ def locate_cmd(stores, model_path, images, camera_table, gsd_m, altitude, fov, h
     todo = list(dict.fromkeys([*images, *table]))
     if not todo:
         raise click.UsageError("give IMAGES, or a --cameras table that lists them")
+    check_not_input(output, [*todo, *stores, model_path, camera_table])
     flags = CameraReading(heading_deg=heading, altitude_m=altitude, fov_deg=fov, gsd_m=gsd_m).check("options")
     queries = []
     for p in todo:
@@ -139,7 +143,7 @@ def locate_cmd(stores, model_path, images, camera_table, gsd_m, altitude, fov, h
             if footprint:
                 feats.append(polygon_feature(loc.footprint(best), {"image": q.name, "kind": "footprint"}))
             props = feat["properties"]
-            click.echo(json.dumps({k: props[k] for k in ("image", "district", "lon", "lat", "score", "refined",
+            click.echo(dumps_json({k: props[k] for k in ("image", "district", "lon", "lat", "score", "refined",
                                                          "confidence", "heading_deg")}
                                   | ({"error_m": round(props["error_m"], 2)} if "error_m" in props else {})))
     write_geojson(feature_collection(feats), output, overwrite=overwrite)
@@ -160,14 +164,15 @@ def locate_cmd(stores, model_path, images, camera_table, gsd_m, altitude, fov, h
               help="Query windows north-up, or turned to random headings that the locator is told exactly "
                    "(known), within --heading-tolerance (tolerance), or not at all (unknown).")
 @heading_tolerance_option
-@click.option("--scale-error", type=click.FloatRange(0, 0.5, max_open=True), default=0.0, show_default=True,
+@click.option("--scale-error", type=FiniteFloat(0, 0.5, max_open=True), default=0.0, show_default=True,
               help="Tell the locator each query's GSD off by up to this fraction (and that it may be).")
 @out_dir_option("Writes retrieval.json, retrieval.md, retrieval.png and positions.geojson here.")
+@overwrite_option
 @backbone_option()
 @weights_option
 @quiet_option
 def evaluate_retrieval_cmd(stores, query_maps, per_district, top_k, refine, model_path, seed, rotate,
-                           heading_tolerance_deg, scale_error, out_dir, backbone, weights, quiet):
+                           heading_tolerance_deg, scale_error, out_dir, overwrite, backbone, weights, quiet):
     """Errors in metres of random query-provider windows against the stores (Tables 3 and 4).
 
     Writes retrieval.json (figures, per-query records, precision and recall by confidence),
@@ -175,10 +180,12 @@ def evaluate_retrieval_cmd(stores, query_maps, per_district, top_k, refine, mode
     """
     from localize.backbones import load_backbone
     from localize.classifier import DistrictClassifier
+    from geotiles.files import check_output_dir
     from localize.evaluation import Protocol, evaluate_retrieval, write_evaluation
 
     if len(stores) != len(query_maps):
         raise click.UsageError(f"{len(stores)} --store for {len(query_maps)} --query-map: give them in pairs")
+    check_output_dir(out_dir, overwrite)
     b = load_backbone(backbone, weights)
     clf = DistrictClassifier.load(model_path) if model_path else None
     protocol = Protocol(rotate, 15.0 if heading_tolerance_deg is None else heading_tolerance_deg, scale_error)
@@ -188,7 +195,7 @@ def evaluate_retrieval_cmd(stores, query_maps, per_district, top_k, refine, mode
     out_dir.mkdir(parents=True, exist_ok=True)
     write_evaluation(r, out_dir / "retrieval.json")
     a = r["results"]["all"]
-    click.echo(json.dumps({"retrieval": a["retrieval"], "refined": a.get("refined")}))
+    click.echo(dumps_json({"retrieval": a["retrieval"], "refined": a.get("refined")}))
 
 
 COMMANDS = (index_cmd, locate_cmd, evaluate_retrieval_cmd)

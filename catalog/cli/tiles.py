@@ -2,17 +2,19 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
 import click
 
+from geotiles.files import check_not_input, dumps_json
 from geotiles.gtiff import COMPRESSIONS
 from geotiles.synthetic import CITIES, MIN_SIZE_PX, ROLES
 
 from .options import (
+    FINITE,
     WINDOW_PX,
+    FiniteFloat,
     download_options,
     json_option,
     make_download_options,
@@ -32,12 +34,12 @@ full_option = click.option("--full", is_flag=True, help="Synthetic districts at 
 @click.option("--provider", "-p", required=True,
               help="Preset (google, bing, esri), URL template ({z} {x} {y} {-y} {q} {s}), tile folder, "
                    "or synthetic:CITY/ROLE.")
-@click.option("--bbox", nargs=4, type=float, default=None, metavar="WEST SOUTH EAST NORTH",
+@click.option("--bbox", nargs=4, type=FINITE, default=None, metavar="WEST SOUTH EAST NORTH",
               help="Area as lon/lat degrees.")
 @click.option("--geojson", type=click.Path(path_type=Path), default=None,
               help="Area as an RFC 7946 polygon file; pixels outside it are masked.")
 @click.option("--zoom", "-z", type=int, default=None, help="Tile zoom (0-23).")
-@click.option("--resolution", "gsd_m", type=float, default=None,
+@click.option("--resolution", "gsd_m", type=FINITE, default=None,
               help="Ground metres per pixel at the area's latitude (the zoom is chosen and reported).")
 @click.option("--crs", default=None, help="Reproject the output (e.g. EPSG:32636 for UTM metres).")
 @click.option("--crop", is_flag=True, help="Cut to the exact bbox instead of whole tiles.")
@@ -46,13 +48,17 @@ full_option = click.option("--full", is_flag=True, help="Synthetic districts at 
               help="GeoTIFF compression (deflate level 1; deflate9 smaller, slower; jpeg lossy).")
 @click.option("--max-tiles", type=click.IntRange(min=1), default=None,
               help="Refuse requests for more tiles [default: 20000].")
+@click.option("--max-missing", type=FiniteFloat(0, 1), default=None, metavar="FRACTION",
+              help="Accept up to this fraction of tiles failing for good (masked) [default: 0: any failure is an "
+                   "error and leaves the output as it was].")
+@click.option("--allow-missing", is_flag=True, help="Accept any number of failed tiles (same as --max-missing 1).")
 @download_options
 @output_option
 @overwrite_option
 @quiet_option
 @json_option
-def fetch_cmd(provider, bbox, geojson, zoom, gsd_m, crs, crop, cog, compress, max_tiles, workers, rate, timeout,
-              retries, cache_dir, no_cache, user_agent, output, overwrite, quiet, as_json):
+def fetch_cmd(provider, bbox, geojson, zoom, gsd_m, crs, crop, cog, compress, max_tiles, max_missing, allow_missing,
+              workers, rate, timeout, retries, cache_dir, no_cache, user_agent, output, overwrite, quiet, as_json):
     """Fetch provider tiles over an area into one GeoTIFF with exact georeferencing."""
     from geotiles.ingest import DEFAULT_MAX_TILES, fetch
 
@@ -60,13 +66,18 @@ def fetch_cmd(provider, bbox, geojson, zoom, gsd_m, crs, crop, cog, compress, ma
         raise click.UsageError("give exactly one of --bbox and --geojson")
     if (zoom is None) == (gsd_m is None):
         raise click.UsageError("give exactly one of --zoom and --resolution")
+    if allow_missing and max_missing is not None:
+        raise click.UsageError("give at most one of --allow-missing and --max-missing")
+    if geojson is not None:
+        check_not_input(output, [geojson])
     summary = fetch(
         provider, output, bbox=bbox, area=geojson, zoom=zoom, gsd_m=gsd_m, crs=crs, crop=crop,
-        cog=cog, compress=compress, max_tiles=max_tiles or DEFAULT_MAX_TILES, overwrite=overwrite, quiet=quiet,
+        cog=cog, compress=compress, max_tiles=DEFAULT_MAX_TILES if max_tiles is None else max_tiles,
+        max_missing=1.0 if allow_missing else (max_missing or 0.0), overwrite=overwrite, quiet=quiet,
         options=make_download_options(workers, rate, timeout, retries, cache_dir, no_cache, user_agent),
         log=None if quiet else (lambda m: click.echo(m, err=True)),
     )
-    click.echo(json.dumps(summary.to_dict()) if as_json else summary.line())
+    click.echo(dumps_json(summary.to_dict()) if as_json else summary.line())
 
 
 @click.command("serve")
@@ -105,21 +116,21 @@ def serve_cmd(directory, synthetic, role, size_px, full, host, port, verbose):
 @click.argument("maps", nargs=-1, required=True, type=click.Path(path_type=Path))
 @output_option
 @click.option("--window", type=WINDOW_PX, default=None, help="Window edge in pixels.")
-@click.option("--window-m", type=click.FloatRange(min=0, min_open=True), default=None,
+@click.option("--window-m", type=FiniteFloat(min=0, min_open=True), default=None,
               help="Window edge in ground metres.")
 @click.option("--stride", type=click.IntRange(min=1), default=None, help="Stride in pixels [default: the window].")
-@click.option("--stride-m", type=click.FloatRange(min=0, min_open=True), default=None, help="Stride in ground metres.")
+@click.option("--stride-m", type=FiniteFloat(min=0, min_open=True), default=None, help="Stride in ground metres.")
 @click.option("--balance", type=click.IntRange(min=1), default=None,
               help="Choose each map's stride to yield about N patches.")
 @click.option("--jitter", type=click.IntRange(min=0), default=0, show_default=True,
               help="Move each window by a seeded uniform integer in [-J, J] px per axis.")
 @seed_option
-@click.option("--split", type=click.FloatRange(0, 1, min_open=True, max_open=True), default=None,
+@click.option("--split", type=FiniteFloat(0, 1, min_open=True, max_open=True), default=None,
               help="Share of each map's rows kept for validation (spatial split).")
 @click.option("--split-gap", type=click.IntRange(min=0), default=None, help="Pixels between the two bands [default: 0].")
-@click.option("--max-masked", type=click.FloatRange(0, 1), default=0.05, show_default=True,
+@click.option("--max-masked", type=FiniteFloat(0, 1), default=0.05, show_default=True,
               help="Skip windows with a larger share of masked pixels.")
-@click.option("--resize", type=click.IntRange(min=8), default=None,
+@click.option("--resize", type=click.IntRange(8, 4096), default=None,
               help="Store patches at this size (e.g. 224); geometry stays.")
 @click.option("--names", default=None, help="District names, comma-separated, one per map [default: from paths].")
 @overwrite_option
@@ -135,7 +146,7 @@ def patches_cmd(maps, output, window, window_m, stride, stride_m, balance, jitte
                       balance=balance, jitter=jitter, seed=seed, split=split, split_gap=split_gap,
                       max_masked=max_masked, resize=resize, names=names.split(",") if names else None,
                       overwrite=overwrite)
-    click.echo(json.dumps(s.to_dict()) if as_json else s.line())
+    click.echo(dumps_json(s.to_dict()) if as_json else s.line())
 
 
 COMMANDS = (fetch_cmd, serve_cmd, patches_cmd)
