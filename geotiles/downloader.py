@@ -11,8 +11,9 @@ import email.utils
 import random
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -188,9 +189,11 @@ class TileDownloader:
     def iter_results(
         self, tiles: Iterable[mercantile.Tile], prepare: Callable[[TileResult], TileResult] | None = None
     ) -> Iterator[TileResult]:
-        """Yield one :class:`TileResult` per tile, in completion order.
+        """Yield one :class:`TileResult` per tile, in the order of ``tiles``.
 
-        ``prepare``, if given, runs on each result in the worker thread (array work that
+        Up to four tiles per worker are in flight; results are handed on in order, so what
+        is written from them (a GeoTIFF's block layout) is the same byte for byte on every
+        run. ``prepare``, if given, runs on each result in the worker thread (array work that
         would otherwise hold up the consumer).
 
         Raises
@@ -203,31 +206,27 @@ class TileDownloader:
         workers = max(1, min(self.options.workers, len(tiles) or 1))
         probe = min(3, len(tiles))
         reached, unreachable = False, 0
-        pending: set[Future[TileResult]] = set()
+        pending: deque[Future[TileResult]] = deque()
         it = iter(tiles)
         work = self.fetch_one if prepare is None else (lambda t: prepare(self.fetch_one(t)))
         with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="tile") as pool:
             try:
                 for tile in it:
-                    pending.add(pool.submit(work, tile))
+                    pending.append(pool.submit(work, tile))
                     if len(pending) >= 4 * workers:
                         break
                 while pending:
-                    done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for fut in done:
-                        result = fut.result()
-                        if result.unreachable and not reached:
-                            unreachable += 1
-                            if unreachable >= probe:
-                                raise ProviderUnreachable(
-                                    f"cannot reach {self.provider.name}: {result.error}"
-                                )
-                        else:
-                            reached = True
-                        yield result
-                        nxt = next(it, None)
-                        if nxt is not None:
-                            pending.add(pool.submit(work, nxt))
+                    result = pending.popleft().result()
+                    if result.unreachable and not reached:
+                        unreachable += 1
+                        if unreachable >= probe:
+                            raise ProviderUnreachable(f"cannot reach {self.provider.name}: {result.error}")
+                    else:
+                        reached = True
+                    nxt = next(it, None)
+                    if nxt is not None:
+                        pending.append(pool.submit(work, nxt))
+                    yield result
             finally:
                 for fut in pending:
                     fut.cancel()

@@ -20,7 +20,9 @@ def _handler(signum, frame) -> None:
 
 
 def install() -> None:
-    """Remember SIGINT (and raise :class:`KeyboardInterrupt`, as Python does); main thread only."""
+    """Remember SIGINT (and raise :class:`KeyboardInterrupt`, as Python does); main thread only.
+    A new install forgets an earlier run's interrupt."""
+    _requested.clear()
     if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
         signal.signal(signal.SIGINT, _handler)
 

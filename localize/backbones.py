@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from geotiles.errors import first_line
 from geotiles.files import atomic_output, cache_dir
 
 from .errors import PreprocessingMismatch, UnknownBackbone, WeightsNotFound
@@ -142,12 +143,28 @@ def _layer_kinds() -> list[str]:
     return kinds
 
 
+def _load_state(path: Path) -> dict[str, torch.Tensor]:
+    """A state dict from a weights file (tensors only: ``weights_only``, so no pickled code runs)."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for a damaged or foreign file
+        raise WeightsNotFound(f"cannot read weights {path} (empty, corrupt, truncated or not a state dict): "
+                              f"{first_line(exc)[:160]}") from None
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise WeightsNotFound(f"weights {path} are not a state dict of tensors")
+    return state
+
+
 def packaged_state_dict() -> dict[str, torch.Tensor]:
     """The packaged conv weights, converted once and cached, checked by sha256."""
     path = cache_dir("weights") / "vgg16_imagenet_conv_packaged.pt"
+    state = None
     if path.is_file():
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    else:
+        try:
+            state = _load_state(path)
+        except WeightsNotFound:
+            path.unlink(missing_ok=True)  # a damaged cache: convert again
+    if state is None:
         state = convert_packaged()
         with atomic_output(path) as tmp:
             torch.save(state, tmp)
@@ -222,12 +239,12 @@ def load_backbone(name: str = "vgg16", weights: str = "auto") -> Backbone:
             p = Path(weights)
             if not p.is_file():
                 raise WeightsNotFound(f"weights file not found: {p}")
-            state, tag, prep = torch.load(p, map_location="cpu", weights_only=True), f"file:{p.name}", TORCHVISION
+            state, tag, prep = _load_state(p), f"file:{p.name}", TORCHVISION
         elif weights == "torchvision" or (weights == "auto" and torchvision_file()):
             p = torchvision_file()
             if p is None:
                 raise WeightsNotFound(f"no {TORCHVISION_VGG16_FILE} in the torch hub cache (set TORCH_HOME or use --weights packaged)")
-            state, tag, prep = torch.load(p, map_location="cpu", weights_only=True), "torchvision", TORCHVISION
+            state, tag, prep = _load_state(p), "torchvision", TORCHVISION
         else:
             state, tag, prep = packaged_state_dict(), "packaged", CAFFE
         state = {k: v for k, v in state.items() if k.startswith("features.")}

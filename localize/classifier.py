@@ -21,11 +21,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from geotiles.errors import first_line
+from geotiles.errors import PatchFileError, first_line
 from geotiles.files import atomic_output, atomic_write_text, dumps_json
 
 from .backbones import Backbone, check_compatible, load_backbone, tensor_digest
-from .errors import ModelError
+from .errors import ModelError, QueryError
 
 
 def relabel(y: np.ndarray, names: Sequence[str], classes: Sequence[str]) -> np.ndarray:
@@ -178,6 +178,11 @@ class DistrictClassifier:
         """Class probabilities (K,) of one RGB image (H, W, 3) uint8, resized to the model's input."""
         import cv2
 
+        from geotiles.samplers import MIN_WINDOW_PX
+
+        if image.ndim != 3 or min(image.shape[:2]) < MIN_WINDOW_PX:
+            raise QueryError(f"image of {image.shape[1]}x{image.shape[0]} px is too small to classify: at least "
+                             f"{MIN_WINDOW_PX} px a side, ideally the model's {self.meta.get('window_px')} px window")
         size = int(self.meta.get("input_px", 224))
         x = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
         return self.predict_images(torch.from_numpy(x.transpose(2, 0, 1).copy())[None], backbone)[0]
@@ -224,9 +229,12 @@ def train_classifier(backbone: Backbone, train: str | Path | Sequence[str | Path
         raise ModelError("--fine-tune retrains VGG16's last conv block: use --backbone vgg16 with the block5_pool tap")
     has_split, windows = False, set()
     for f in files:
-        with h5py.File(f) as h5:
-            has_split |= bool((h5["split"][:] == 1).any())
-            windows.add(int(h5.attrs["window_px"]))
+        try:
+            with h5py.File(f, "r") as h5:
+                has_split |= bool((h5["split"][:] == 1).any())
+                windows.add(int(h5.attrs["window_px"]))
+        except (OSError, KeyError, ValueError) as exc:
+            raise PatchFileError(f"{f} is not a patch file (make one with dus patches): {first_line(exc)}") from None
     if len(windows) > 1:
         raise ModelError(f"training files have different window sizes {sorted(windows)}: one model per window size")
     window = windows.pop()

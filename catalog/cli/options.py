@@ -54,7 +54,10 @@ def run_cli(group: click.Group, args: Sequence[str] | None = None, prog_name: st
         group.main(args=args, prog_name=prog_name, standalone_mode=False)
     except click.exceptions.Exit as exc:
         return exc.exit_code
-    except (click.exceptions.Abort, KeyboardInterrupt):
+    except (click.exceptions.Abort, KeyboardInterrupt) as exc:
+        if isinstance(exc.__context__, EOFError):  # click turns an EOFError into Abort too
+            click.echo(f"{prog_name}: error: unexpected end of input: {first_line(exc.__context__)}", err=True)
+            return 2
         click.echo(f"{prog_name}: interrupted", err=True)
         return 130
     except click.ClickException as exc:

@@ -142,6 +142,7 @@ def patches_cmd(maps, output, window, window_m, stride, stride_m, balance, jitte
 
     if window is None and window_m is None:
         raise click.UsageError("give --window or --window-m")
+    check_not_input(output, maps)
     s = write_patches(list(maps), output, window=window, window_m=window_m, stride=stride, stride_m=stride_m,
                       balance=balance, jitter=jitter, seed=seed, split=split, split_gap=split_gap,
                       max_masked=max_masked, resize=resize, names=names.split(",") if names else None,
