@@ -79,13 +79,21 @@ def on_ground(map_path: Path, params: dict[str, Any], keys: tuple[str, ...]) -> 
     return out
 
 
-def fetch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True, verify: bool = False) -> list[Task]:
-    """The fetch stage: one district map per role, cut to the district's polygon."""
+def fetch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True, verify: bool = False,
+                mirrors: dict[str, str] | None = None) -> list[Task]:
+    """The fetch stage: one district map per role, cut to the district's polygon.
+
+    ``mirrors`` maps a provider spec to a URL template serving the same tiles (the demo's
+    loopback servers, whose port changes from run to run): the tiles come from the mirror, and
+    the artefact and the tile cache are recorded under the spec, so a rerun resumes."""
+    from dataclasses import replace
+
     from shapely.geometry import shape
 
     from geotiles.downloader import DownloadOptions
     from geotiles.files import cache_dir
     from geotiles.ingest import fetch
+    from geotiles.providers import resolve_provider
 
     tasks = []
     for role, provider in sorted(d.providers.items()):
@@ -100,7 +108,9 @@ def fetch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True, verify: b
         params = {"stage": "fetch", "provider": provider, "zoom": d.zoom, "geometry": d.geometry, "crop": True}
 
         def run(out: Path, provider=provider) -> dict[str, Any]:
-            fetch(provider, out, area=shape(d.geometry), zoom=d.zoom, crop=True, overwrite=True, quiet=quiet,
+            mirror = (mirrors or {}).get(provider)
+            source = replace(resolve_provider(mirror), cache_name=provider) if mirror else provider
+            fetch(source, out, area=shape(d.geometry), zoom=d.zoom, crop=True, overwrite=True, quiet=quiet,
                   options=DownloadOptions(cache_dir=cache_dir("tiles")))
             return projection_of(out)
 
@@ -234,12 +244,13 @@ CATALOG_STAGES = {"classifier", "retrieval"}
 
 def build(root: str | Path, *, stages: list[str] | None = None, jobs: int = 1, quiet: bool = True,
           log: Callable[[str], None] | None = None, districts: list[str] | None = None,
-          backbone: str | None = None, verify: bool = False) -> BuildReport:
+          backbone: str | None = None, verify: bool = False, mirrors: dict[str, str] | None = None) -> BuildReport:
     """Build every stage (or ``stages``) for every district (or ``districts``) of the catalog at ``root``.
 
     ``backbone`` overrides the classifier stage's (``vgg16``, the paper's). A recorded file is
     trusted when its size and modification time are those recorded, and hashed (sha256)
     otherwise; ``verify`` hashes every file. A file that no longer matches is rebuilt.
+    ``mirrors``: see :func:`fetch_tasks`.
     """
     t0 = time.perf_counter()
     unknown = [s for s in stages or [] if s not in STAGES]
@@ -257,7 +268,7 @@ def build(root: str | Path, *, stages: list[str] | None = None, jobs: int = 1, q
             for slug in districts or cat.slugs():
                 d = cat.district(slug)
                 cat.district_dir(slug)
-                tasks.extend(fetch_tasks(cat, d, quiet=quiet, verify=verify) if stage == "fetch"
+                tasks.extend(fetch_tasks(cat, d, quiet=quiet, verify=verify, mirrors=mirrors) if stage == "fetch"
                              else STAGES[stage](cat, d, quiet=quiet))
         todo = []
         for t in tasks:

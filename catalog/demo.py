@@ -26,6 +26,7 @@ from geotiles.synthetic import DEMO_SIZE_PX, SyntheticCity
 from localize.registry import FAST_BACKBONE
 
 from .build import build
+from .errors import CatalogError
 from .store import DistrictCatalog
 
 #: The demo cuts 500 px windows: its districts need a little more.
@@ -76,6 +77,22 @@ def _is_legacy_demo(out: Path) -> bool:
     return isinstance(r, dict) and r.get("city") == "synthetic7" and "stages" in r
 
 
+def reuse_catalog(root: Path, preset: str, size_px: int) -> None:
+    """Keep the catalog an earlier (perhaps interrupted) demo run left at ``root`` if it is of
+    ``preset`` at ``size_px``, so the build resumes; otherwise make it anew."""
+    if root.exists():
+        try:
+            cat = DistrictCatalog.open(root)
+            same = (cat.stac.extra_fields.get("dus:preset") == preset
+                    and all(d.providers.get("reference", "").endswith(f"@{size_px}") for d in cat.districts()))
+        except CatalogError:
+            same = False
+        if same:
+            return
+        shutil.rmtree(root)
+    DistrictCatalog.init(root, preset, size_px=size_px)
+
+
 def claim_demo_folder(out: Path) -> None:
     """Make ``out`` the demo's: a new or empty folder, or one an earlier demo made (its
     :data:`DEMO_MARK`); refuse any other folder, so that no file of the user's is touched."""
@@ -99,20 +116,20 @@ def run_demo(out: str | Path = "demo-out", *, size_px: int = DEMO_SIZE_PX, jobs:
     out = Path(out)
     claim_demo_folder(out)
     cat_dir = out / "catalog"
-    if cat_dir.exists():
-        shutil.rmtree(cat_dir)
+    reuse_catalog(cat_dir, "synthetic7", size_px)
     thumbs = out / "thumbnails"
     thumbs.mkdir(exist_ok=True)
     report: dict = {"city": "synthetic7", "district_size_px_at_zoom17": size_px, "stages": {}, "out": str(out)}
+    specs = {role: f"synthetic:synthetic7/{role}@{size_px}" for role in ("reference", "query")}
     with TileServer(SyntheticCity("synthetic7", "reference", size_px).tile_bytes) as ref_srv, \
             TileServer(SyntheticCity("synthetic7", "query", size_px).tile_bytes) as qry_srv:
         log(f"serving the synthetic city: reference {ref_srv.template()}  query {qry_srv.template()}")
-        cat = DistrictCatalog.init(cat_dir, "synthetic7", size_px=size_px,
-                                   providers={"reference": ref_srv.template(), "query": qry_srv.template()})
         t = time.perf_counter()
-        rep = build(cat_dir, stages=["fetch"], jobs=jobs, quiet=True, log=None if quiet else log)
+        rep = build(cat_dir, stages=["fetch"], jobs=jobs, quiet=True, log=None if quiet else log,
+                    mirrors={specs["reference"]: ref_srv.template(), specs["query"]: qry_srv.template()})
         report["stages"]["fetch"] = {"seconds": round(time.perf_counter() - t, 1), "built": len(rep.built),
-                                     "tiles_served": ref_srv.requests + qry_srv.requests}
+                                     "tiles_served": ref_srv.requests + qry_srv.requests,
+                                     "providers": {k: f"{v} (served on loopback HTTP)" for k, v in specs.items()}}
     cat = DistrictCatalog.open(cat_dir)
     report["stac_items_valid"] = cat.validate()
     rows, districts = [], []
@@ -211,9 +228,7 @@ def flight_stage(out: Path, *, single_every: int = SINGLE_EVERY, log: Callable[[
 
     t = time.perf_counter()
     root = out / "flight-catalog"
-    if root.exists():
-        shutil.rmtree(root)
-    DistrictCatalog.init(root, "adjoining7", size_px=FLIGHT_SIZE_PX)
+    reuse_catalog(root, "adjoining7", FLIGHT_SIZE_PX)
     build(root, stages=["fetch", "index"], districts=list(FLIGHT_DISTRICTS), quiet=True)
     cat = DistrictCatalog.open(root)
     a, b = (cat.district(s).bbox for s in FLIGHT_DISTRICTS)

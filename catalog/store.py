@@ -172,10 +172,10 @@ class DistrictCatalog:
             stac.set_root(stac)
             stac.catalog_type = pystac.CatalogType.SELF_CONTAINED
             list(stac.get_items())  # resolve every item now, so damage is found here
-        except (ValueError, pystac.STACError, KeyError, TypeError, AttributeError, OSError) as exc:
-            if isinstance(exc, CorruptCatalog):
-                raise
-            raise CorruptCatalog(f"catalog at {root} is damaged: {exc}") from exc
+        except CorruptCatalog:
+            raise
+        except Exception as exc:  # pystac's errors are plain Exceptions; a damaged file raises any of many
+            raise CorruptCatalog(f"catalog at {root} is damaged: {type(exc).__name__}: {exc}") from exc
         return cls(root, stac)
 
     # -- districts ------------------------------------------------------------
@@ -261,6 +261,12 @@ class DistrictCatalog:
 
     def district(self, slug: str) -> District:
         item = self._item(slug)
+        try:
+            return self._district(slug, item)
+        except (TypeError, ValueError, AttributeError, KeyError, IndexError) as exc:
+            raise CorruptCatalog(f"district {slug!r} of {self.root} is damaged: {type(exc).__name__}: {exc}") from exc
+
+    def _district(self, slug: str, item: pystac.Item) -> District:
         p = item.properties
         arts = {}
         for key, asset in item.assets.items():

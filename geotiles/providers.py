@@ -62,6 +62,8 @@ class Provider:
     terms: str = ""
     max_zoom: int = 23
     headers: dict[str, str] = field(default_factory=dict, hash=False, compare=False)
+    #: names the tiles in a cache instead of the template (a mirror at a changing address)
+    cache_name: str | None = field(default=None, compare=False)
 
     @property
     def is_http(self) -> bool:
@@ -82,8 +84,9 @@ class Provider:
     @property
     def cache_key(self) -> str:
         """A short stable name for this provider's tiles in a cache folder."""
-        digest = hashlib.sha256(self.template.encode()).hexdigest()[:12]
-        return f"{re.sub(r'[^A-Za-z0-9_-]+', '_', self.name)[:32]}-{digest}"
+        key = self.cache_name or self.template
+        digest = hashlib.sha256(key.encode()).hexdigest()[:12]
+        return f"{re.sub(r'[^A-Za-z0-9_-]+', '_', self.cache_name or self.name)[:32]}-{digest}"
 
 
 #: Built-in presets. Each provider's terms govern what you may do with its tiles:

@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import re
 import socket
+import struct
 import sys
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -32,11 +34,68 @@ _CONTENT_TYPES = {"jpeg": "image/jpeg", "png": "image/png", "webp": "image/webp"
 
 @dataclass
 class Reply:
-    """A non-tile answer a source may give (tests use it to play a faulty server)."""
+    """A non-tile answer a source may give (tests use it to play a faulty server).
+
+    ``status`` :data:`RESET` drops the connection without an answer; ``delay_s`` waits
+    before answering (a server slower than the client's time-out)."""
 
     status: int
     body: bytes = b""
     headers: dict[str, str] = field(default_factory=dict)
+    delay_s: float = 0.0
+
+
+#: The :class:`Reply` status that resets the connection instead of answering.
+RESET = 0
+#: The kinds of fault :class:`FaultySource` plays.
+FAULTS = ("429-retry-after", "429", "503", "reset", "slow", "truncated", "corrupt", "html")
+
+
+class FaultySource:
+    """A tile source that fails a seeded share of requests, every way a real server does.
+
+    Each request for a tile fails with probability ``rate`` (seeded by the tile and how
+    often it was asked for), up to ``max_faults`` times per tile, with the next of :data:`FAULTS`:
+    429 with and without Retry-After, 503, a reset connection, an answer slower than
+    ``slow_s``, a truncated body, a corrupt image, an HTML page with 200. ``rate`` 1 and
+    ``max_faults`` None fail every request. Counts of requests and faults are kept.
+    """
+
+    def __init__(self, source: Callable[[mercantile.Tile], bytes | None], rate: float = 0.3, seed: int = 0,
+                 max_faults: int | None = 3, slow_s: float = 1.0) -> None:
+        self.source, self.rate, self.seed, self.max_faults, self.slow_s = source, rate, seed, max_faults, slow_s
+        self.asked: dict[mercantile.Tile, int] = {}
+        self.faults: dict[str, int] = dict.fromkeys(FAULTS, 0)
+        self.lock = threading.Lock()
+
+    def __call__(self, tile: mercantile.Tile) -> bytes | None | Reply:
+        import numpy as np
+
+        with self.lock:
+            n = self.asked.get(tile, 0)
+            self.asked[tile] = n + 1
+        rng = np.random.default_rng([self.seed, tile.z, tile.x, tile.y, n])
+        if rng.random() >= self.rate or (self.max_faults is not None and n >= self.max_faults):
+            return self.source(tile)
+        with self.lock:  # the kinds in turn, so a few dozen faults play every one
+            kind = FAULTS[sum(self.faults.values()) % len(FAULTS)]
+            self.faults[kind] += 1
+        body = self.source(tile) or b""
+        return {
+            "429-retry-after": lambda: Reply(429, b"slow down", {"Retry-After": "0"}),
+            "429": lambda: Reply(429, b"slow down"),
+            "503": lambda: Reply(503, b"busy"),
+            "reset": lambda: Reply(RESET),
+            "slow": lambda: Reply(200, body, delay_s=self.slow_s),
+            "truncated": lambda: Reply(200, body[: max(1, len(body) // 3)]),
+            "corrupt": lambda: Reply(200, body[:16] + bytes(rng.integers(0, 256, 2048, dtype=np.uint8))),
+            "html": lambda: Reply(200, b"<html><body>Rate limit exceeded</body></html>",
+                                  {"Content-Type": "text/html"}),
+        }[kind]()
+
+    @property
+    def requests(self) -> int:
+        return sum(self.asked.values())
 
 
 #: What the server serves: a tile source (:mod:`geotiles.sources`), which may also answer a
@@ -100,6 +159,12 @@ class _Handler(BaseHTTPRequestHandler):
             return
         self.server.count += 1
         if isinstance(body, Reply):
+            if body.delay_s:
+                time.sleep(body.delay_s)
+            if body.status == RESET:
+                self.close_connection = True
+                self.connection.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+                return
             self._send(body.status, body.body, body.headers)
         elif body is None:
             self._send(404, b"no tile here", {"Content-Type": "text/plain"})

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 import rasterio
 from affine import Affine
-
 from conftest import make_map
+
 from geotiles.imaging import encode_png
 
 
@@ -191,6 +191,8 @@ CASES = {
     "train-lr-inf": ([*TRAIN, "--patches", "{patches.h5}", "--lr", "inf"], "finite"),
     "train-output-is-input": (["train", "--patches", "{patches.h5}", "-o", "{patches.h5}", "--overwrite"],
                               "also an input"),
+    "train-tap-of-another-backbone": ([*TRAIN, "--patches", "{patches.h5}", "--backbone", "efficientnet-lite0",
+                                       "--tap", "block4_pool"], "no layer"),
     "train-weights-corrupt": ([*TRAIN, "--patches", "{patches.h5}", "--weights", "{corrupt.pt}"], "weights"),
     # evaluate, classify
     **{f"evaluate-{k}": (["evaluate", "--model", "{%s}" % k, "--patches", "{patches.h5}"], "model") for k in

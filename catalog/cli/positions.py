@@ -178,9 +178,9 @@ def evaluate_retrieval_cmd(stores, query_maps, per_district, top_k, refine, mode
     Writes retrieval.json (figures, per-query records, precision and recall by confidence),
     retrieval.md (the table), retrieval.png (a histogram of the errors) and positions.geojson.
     """
+    from geotiles.files import check_output_dir
     from localize.backbones import load_backbone
     from localize.classifier import DistrictClassifier
-    from geotiles.files import check_output_dir
     from localize.evaluation import Protocol, evaluate_retrieval, write_evaluation
 
     if len(stores) != len(query_maps):
