@@ -11,9 +11,8 @@ import email.utils
 import random
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -191,9 +190,10 @@ class TileDownloader:
     ) -> Iterator[TileResult]:
         """Yield one :class:`TileResult` per tile, in the order of ``tiles``.
 
-        Up to four tiles per worker are in flight; results are handed on in order, so what
-        is written from them (a GeoTIFF's block layout) is the same byte for byte on every
-        run. ``prepare``, if given, runs on each result in the worker thread (array work that
+        Up to four tiles per worker are in flight, and up to sixteen per worker are held until
+        the ones before them arrive: results are handed on in order, so what is written from
+        them (a GeoTIFF's block layout) is the same byte for byte on every run, while one slow
+        tile does not stall the others. ``prepare``, if given, runs on each result in the worker thread (array work that
         would otherwise hold up the consumer).
 
         Raises
@@ -204,28 +204,32 @@ class TileDownloader:
         """
         tiles = list(tiles)
         workers = max(1, min(self.options.workers, len(tiles) or 1))
+        in_flight, ahead = 4 * workers, 16 * workers  # downloads at once; results held for order
         probe = min(3, len(tiles))
         reached, unreachable = False, 0
-        pending: deque[Future[TileResult]] = deque()
-        it = iter(tiles)
+        pending: dict[Future[TileResult], int] = {}
+        done: dict[int, TileResult] = {}
+        submitted = handed = 0
         work = self.fetch_one if prepare is None else (lambda t: prepare(self.fetch_one(t)))
         with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="tile") as pool:
             try:
-                for tile in it:
-                    pending.append(pool.submit(work, tile))
-                    if len(pending) >= 4 * workers:
-                        break
-                while pending:
-                    result = pending.popleft().result()
+                while handed < len(tiles):
+                    while submitted < len(tiles) and len(pending) < in_flight and submitted - handed < ahead:
+                        pending[pool.submit(work, tiles[submitted])] = submitted
+                        submitted += 1
+                    if handed not in done:
+                        finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                        for fut in finished:
+                            done[pending.pop(fut)] = fut.result()
+                        continue
+                    result = done.pop(handed)
+                    handed += 1
                     if result.unreachable and not reached:
                         unreachable += 1
                         if unreachable >= probe:
                             raise ProviderUnreachable(f"cannot reach {self.provider.name}: {result.error}")
                     else:
                         reached = True
-                    nxt = next(it, None)
-                    if nxt is not None:
-                        pending.append(pool.submit(work, nxt))
                     yield result
             finally:
                 for fut in pending:

@@ -174,6 +174,14 @@ class DistrictClassifier:
         return torch.softmax(self.head(torch.from_numpy(np.asarray(feats, np.float32))), 1).numpy()
 
     @torch.no_grad()
+    def check_ground_size(self, side_m: float, name: str = "the image") -> None:
+        """Refuse an image less than half the model's window on the ground (``side_m``: its
+        shorter side in ground metres): it shows too little of a district to tell which."""
+        window_m = self.meta.get("window_m")
+        if window_m and side_m < 0.5 * window_m:
+            raise QueryError(f"{name} covers {side_m:.0f} m, too small to classify: the model saw {window_m:.0f} m "
+                             "windows (give an image at least half that wide)")
+
     def predict_image(self, image: np.ndarray, backbone: Backbone | None = None) -> np.ndarray:
         """Class probabilities (K,) of one RGB image (H, W, 3) uint8, resized to the model's input."""
         import cv2
@@ -227,12 +235,13 @@ def train_classifier(backbone: Backbone, train: str | Path | Sequence[str | Path
     tap = tap or backbone.default_tap
     if fine_tune and (backbone.name != "vgg16" or tap not in ("block5_pool", "layer18")):
         raise ModelError("--fine-tune retrains VGG16's last conv block: use --backbone vgg16 with the block5_pool tap")
-    has_split, windows = False, set()
+    has_split, windows, ground = False, set(), []
     for f in files:
         try:
             with h5py.File(f, "r") as h5:
                 has_split |= bool((h5["split"][:] == 1).any())
                 windows.add(int(h5.attrs["window_px"]))
+                ground += [float(g) for g in np.atleast_1d(h5.attrs.get("ground_m_per_px", []))]
         except (OSError, KeyError, ValueError) as exc:
             raise PatchFileError(f"{f} is not a patch file (make one with dus patches): {first_line(exc)}") from None
     if len(windows) > 1:
@@ -254,7 +263,8 @@ def train_classifier(backbone: Backbone, train: str | Path | Sequence[str | Path
     head, hist = train_head(np.vstack(xs), np.concatenate(ys), classes, epochs=epochs, lr=lr, seed=seed,
                             x_val=xv, y_val=yv)
     meta = {"classes": classes, "backbone": backbone.describe(), "tap": tap, "channels": int(xs[0].shape[1]),
-            "window_px": window, "input_px": 224, "views": views, "epochs": epochs, "lr": lr, "seed": seed,
+            "window_px": window, "window_m": round(window * float(np.median(ground)), 2) if ground else None,
+            "input_px": 224, "views": views, "epochs": epochs, "lr": lr, "seed": seed,
             "train_patches": [str(f) for f in files], "train_accuracy": hist["train_accuracy"],
             "val_accuracy": hist.get("val_accuracy"), "fine_tuned": None}
     clf = DistrictClassifier(head, meta)

@@ -9,9 +9,9 @@ Reported per district: mean, median and 90th-percentile error (m), recall within
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Iterator, Sequence
-import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 

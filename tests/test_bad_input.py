@@ -61,6 +61,7 @@ def inputs(tmp_path_factory, vgg):
                        crs="EPSG:3857", transform=Affine(1.19, 0, 3.49e6, 0, -1.19, 3.51e6)) as ds:
         ds.write(np.ones((3, 64, 64), np.int8))
     p["int8.tif"] = d / "int8.tif"
+    p["small.tif"] = make_map(d / "small.tif", 40, 40, mask="none", res=0.5)  # 20 m; the model saw 66 m
     p["tiny.png"] = d / "tiny.png"
     p["tiny.png"].write_bytes(encode_png(np.zeros((1, 1, 3), np.uint8)))
     p["image.png"] = d / "image.png"
@@ -205,6 +206,7 @@ CASES = {
     "classify-image-corrupt": (["classify", "--model", "{model.pt}", "{corrupt.png}"], "corrupt.png"),
     "classify-image-empty": (["classify", "--model", "{model.pt}", "{empty.png}"], "empty.png"),
     "classify-image-1px": (["classify", "--model", "{model.pt}", "{tiny.png}"], "too small"),
+    "classify-image-small-on-the-ground": (["classify", "--model", "{model.pt}", "{small.tif}"], "too small"),
     # locate
     **{f"locate-store-{k}": (["locate", "--store", "{%s}" % k, "--gsd", "1.2", "{image.png}", "-o",
                               "{out}/p.geojson"], k) for k in

@@ -67,7 +67,7 @@ def test_pixels_to_lonlat_and_back(crs, res, frac, col, row):
     c2, r2 = g.px(float(lon), float(lat))
     assert math.isclose(c2, col, abs_tol=1e-6) and math.isclose(r2, row, abs_tol=1e-6)
     w = Window(col, row, 10, 10)
-    assert g.window_transform(w) * (0, 0) == t * (col, row)
+    assert g.window_transform(w) @ (0, 0) == t @ (col, row)
 
 
 json_values = st.recursive(

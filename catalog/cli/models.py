@@ -105,10 +105,28 @@ def classify_cmd(model_path, images):
     clf = DistrictClassifier.load(model_path)
     b = clf.backbone()
     for p in images:
-        prob = clf.predict_image(read_image(p), b)
+        rgb = read_image(p)
+        gsd = _gsd_of(p)
+        if gsd is not None:  # a georeferenced image says how much ground it shows
+            clf.check_ground_size(min(rgb.shape[:2]) * gsd, str(p))
+        prob = clf.predict_image(rgb, b)
         k = int(prob.argmax())
         click.echo(dumps_json({"image": str(p), "district": clf.classes[k], "probability": float(prob[k]),
                                "probabilities": dict(zip(clf.classes, map(float, prob)))}))
+
+
+def _gsd_of(path: Path) -> float | None:
+    """Ground metres per pixel of a georeferenced GeoTIFF, else None."""
+    from geotiles.errors import RasterError
+    from geotiles.maps import DistrictMap
+
+    if path.suffix.lower() not in (".tif", ".tiff"):
+        return None
+    try:
+        with DistrictMap(path) as m:
+            return m.gsd_m
+    except RasterError:
+        return None
 
 
 def _windows(ctx, param, value: str) -> list[int]:
