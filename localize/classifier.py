@@ -400,7 +400,8 @@ def plot_confusion(m: dict, path: str | Path, title: str = "") -> None:
     """A confusion-matrix PNG like the paper's Fig. 5 (rows: true district, columns: predicted)."""
     import matplotlib
 
-    matplotlib.use("Agg")
+    if "inline" not in matplotlib.get_backend():  # a notebook keeps its own backend
+        matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     cm = np.array(m["confusion_matrix"], float)

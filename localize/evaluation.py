@@ -279,7 +279,8 @@ def plot_errors(res: dict, path: str | Path) -> None:
     """A histogram PNG of the per-query errors (metres, log scale), retrieval and refined."""
     import matplotlib
 
-    matplotlib.use("Agg")
+    if "inline" not in matplotlib.get_backend():  # a notebook keeps its own backend
+        matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     q = res["queries"]

@@ -55,7 +55,8 @@ def plot_sweep(results: Sequence[dict], path: str | Path, title: str = "") -> No
     """Accuracy against window size, one line per sweep (the paper's Fig. 3)."""
     import matplotlib
 
-    matplotlib.use("Agg")
+    if "inline" not in matplotlib.get_backend():  # a notebook keeps its own backend
+        matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))

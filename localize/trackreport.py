@@ -51,11 +51,36 @@ def track_csv(frames: list[FrameTrack]) -> str:
     return buf.getvalue()
 
 
+def read_track_csv(path: str | Path) -> list[FrameTrack]:
+    """The frames of a ``track.csv`` that :func:`write_track` wrote (numbers, flags and empty
+    cells read back as float, bool and None)."""
+    types = {x.name: x.type for x in fields(FrameTrack)}
+    frames = []
+    with open(path, newline="") as fh:
+        for row in csv.DictReader(fh):
+            vals = {}
+            for k, v in row.items():
+                t = str(types.get(k, "str"))
+                if v == "":
+                    vals[k] = None
+                elif t.startswith("bool"):
+                    vals[k] = v == "True"
+                elif t.startswith("int"):
+                    vals[k] = int(v)
+                elif t.startswith("float"):
+                    vals[k] = float(v)
+                else:
+                    vals[k] = v
+            frames.append(FrameTrack(**{k: v for k, v in vals.items() if k in types}))
+    return frames
+
+
 def plot_errors(frames: list[FrameTrack], path: Path, title: str) -> None:
     """Error over time (fused and single-frame) and confidence, as PNG."""
     import matplotlib
 
-    matplotlib.use("Agg")
+    if "inline" not in matplotlib.get_backend():  # a notebook keeps its own backend
+        matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     t = np.array([f.time_s for f in frames])
@@ -92,7 +117,8 @@ def plot_map(frames: list[FrameTrack], maps: dict[str, str | Path], path: Path, 
     each district's outline and name."""
     import matplotlib
 
-    matplotlib.use("Agg")
+    if "inline" not in matplotlib.get_backend():  # a notebook keeps its own backend
+        matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     boxes = []

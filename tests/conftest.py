@@ -60,6 +60,35 @@ def heliopolis(tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="session")
+def demo_flight(tmp_path_factory):
+    """The demo's flight stage: two adjoining 1024 px synthetic districts (west and east) built
+    to the index stage, a 36-frame flight from 240 m west of the first's middle to 100 m east of
+    the second's, tracked (tests/test_flight.py, and notebook 04)."""
+    from catalog.demo import flight_stage
+
+    out = tmp_path_factory.mktemp("demo-flight")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("DUS_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
+        result = flight_stage(out, single_every=0, log=lambda m: None)
+    return out, result
+
+
+@pytest.fixture(scope="session")
+def killed_demo(tmp_path_factory):
+    """``dus demo`` (640 px districts, no flight) SIGKILLed five times at seeded random moments of
+    its first half, then rerun to the end (tests/test_kill.py; the notebooks read its catalog):
+    (folder, number of kills, cache folder)."""
+    from test_kill import DUS, env_with, run_killed, run_ok
+
+    out = tmp_path_factory.mktemp("killed-demo") / "demo"
+    cache = tmp_path_factory.mktemp("cache")
+    cmd = [*DUS, "demo", "--out-dir", out, "--size", "640", "--no-flight", "-q"]
+    kills = run_killed(cmd, env_with(cache), seed=2, window_s=(3.0, 15.0))
+    run_ok(cmd, env_with(cache))
+    return out, len(kills)
+
+
 @pytest.fixture
 def run_dus(capsys):
     """Run the ``dus`` console script in-process: ``code, out, err = run_dus([...])`` (err stripped)."""

@@ -123,20 +123,6 @@ def test_cli_flight_errors(tmp_path, run_dus):
     assert code == 2 and "no frames" in err
 
 
-@pytest.fixture(scope="module")
-def demo_flight(tmp_path_factory):
-    """The demo's flight stage: two adjoining 1024 px synthetic districts (west and east) built
-    to the index stage, a 36-frame flight from 240 m west of the first's middle to 100 m east of
-    the second's, tracked."""
-    from catalog.demo import flight_stage
-
-    out = tmp_path_factory.mktemp("demo-flight")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("DUS_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
-        result = flight_stage(out, single_every=0, log=lambda m: None)
-    return out, result
-
-
 def test_flight_across_a_boundary_is_tracked(demo_flight):
     """The filter converges, stays within 50 m, and switches district within a few frames of
     the boundary."""

@@ -50,6 +50,17 @@ def run_killed(cmd: list, env: dict, seed: int, window_s: tuple[float, float]) -
     return moments
 
 
+def startup_s(env: dict) -> float:
+    """Seconds ``dus`` takes to start and exit (imports): kills are timed after it."""
+    return run_ok([*DUS, "--help"], env)
+
+
+def work_window(took: float, start: float, share: float = 0.15) -> tuple[float, float]:
+    """Kill moments within the first ``share`` of a run's work after its start-up: five kills then
+    leave work for the rerun, so every one of them lands in a run that is still working."""
+    return start + 0.02 * (took - start), start + share * (took - start)
+
+
 def run_ok(cmd: list, env: dict) -> float:
     t = time.perf_counter()
     r = subprocess.run([str(c) for c in cmd], env=env, capture_output=True, text=True)
@@ -86,8 +97,8 @@ def test_fetch_killed_five_times_then_rerun(tmp_path, serve):
     cmd = [*DUS, "fetch", "-p", srv.template(), "--bbox", *bbox, "-z", "18", "-o", out, "-q", "--overwrite",
            "--workers", "2"]
     env = env_with(tmp_path / "cache")
-    kills = run_killed(cmd, env, seed=0, window_s=(0.2 * took, 0.5 * took))
-    assert len(kills) >= 3, "the runs ended before they could be killed"
+    kills = run_killed(cmd, env, seed=0, window_s=work_window(took, startup_s(env)))
+    assert len(kills) == KILLS, "a run ended before it could be killed"
     run_ok(cmd, env)
     assert out.read_bytes() == ref.read_bytes()
     assert temp_files(tmp_path / "run") == [] and temp_files(tmp_path / "cache") == []
@@ -130,27 +141,23 @@ def test_build_killed_five_times_then_rerun(tmp_path):
     _catalog(tmp_path / "run")
     cmd = [*DUS, "build", "-c", tmp_path / "run", *args]
     env = env_with(tmp_path / "cache")
-    kills = run_killed(cmd, env, seed=1, window_s=(0.2 * took, 0.95 * took))
-    assert len(kills) >= 3
+    kills = run_killed(cmd, env, seed=1, window_s=work_window(took, startup_s(env)))
+    assert len(kills) == KILLS
     run_ok(cmd, env)
     _same_files(tmp_path / "run", tmp_path / "ref")
     assert temp_files(tmp_path / "run") == []
 
 
 @pytest.mark.slow
-def test_demo_killed_five_times_then_rerun(tmp_path):
+def test_demo_killed_five_times_then_rerun(killed_demo, tmp_path):
     """The demo end to end (small districts, no flight: that is test_flight.py's), after five
     kills in its first half (fetch, patches, classifier): the rerun resumes, its maps equal an
     uninterrupted build's byte for byte, every recorded file matches its checksum, and its
     figures hold."""
     import json
 
-    out = tmp_path / "demo"
-    cmd = [*DUS, "demo", "--out-dir", out, "--size", "640", "--no-flight", "-q"]
-    env = env_with(tmp_path / "cache")
-    kills = run_killed(cmd, env, seed=2, window_s=(3.0, 15.0))
-    assert len(kills) >= 3
-    run_ok(cmd, env)
+    out, kills = killed_demo
+    assert kills == KILLS
     assert temp_files(out) == []
     r = json.loads((out / "report.json").read_text())
     assert r["stac_items_valid"] == 7 and set(r["stages"]) == {"fetch", "classifier", "retrieval"}
