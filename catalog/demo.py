@@ -27,6 +27,7 @@ from localize.registry import FAST_BACKBONE
 
 from .build import build
 from .errors import CatalogError
+from .presets import preset_districts
 from .store import DistrictCatalog
 
 #: The demo cuts 500 px windows: its districts need a little more.
@@ -81,10 +82,9 @@ def reuse_catalog(root: Path, preset: str, size_px: int) -> None:
     """Keep the catalog an earlier (perhaps interrupted) demo run left at ``root`` if it is of
     ``preset`` at ``size_px``, so the build resumes; otherwise make it anew."""
     if root.exists():
+        want = {t.slug: t.providers for t in preset_districts(preset, size_px=size_px)}
         try:
-            cat = DistrictCatalog.open(root)
-            same = (cat.stac.extra_fields.get("dus:preset") == preset
-                    and all(d.providers.get("reference", "").endswith(f"@{size_px}") for d in cat.districts()))
+            same = {d.slug: d.providers for d in DistrictCatalog.open(root).districts()} == want
         except CatalogError:
             same = False
         if same:
@@ -106,8 +106,9 @@ def claim_demo_folder(out: Path) -> None:
 
 def run_demo(out: str | Path = "demo-out", *, size_px: int = DEMO_SIZE_PX, jobs: int = 2, quiet: bool = False,
              backbone: str = FAST_BACKBONE, flight: bool = True, log: Callable[[str], None] = print) -> dict:
-    """Run the demo into ``out`` (see :func:`claim_demo_folder`; its ``catalog`` is made anew) and return the report;
-    ``flight`` adds the flight stage (:func:`flight_stage`)."""
+    """Run the demo into ``out`` (see :func:`claim_demo_folder`; an earlier run's catalog is
+    resumed, :func:`reuse_catalog`) and return the report; ``flight`` adds the flight stage
+    (:func:`flight_stage`)."""
     from localize.baselines import colour_histogram_baseline
 
     t0 = time.perf_counter()
@@ -120,7 +121,7 @@ def run_demo(out: str | Path = "demo-out", *, size_px: int = DEMO_SIZE_PX, jobs:
     thumbs = out / "thumbnails"
     thumbs.mkdir(exist_ok=True)
     report: dict = {"city": "synthetic7", "district_size_px_at_zoom17": size_px, "stages": {}, "out": str(out)}
-    specs = {role: f"synthetic:synthetic7/{role}@{size_px}" for role in ("reference", "query")}
+    specs = DistrictCatalog.open(cat_dir).districts()[0].providers  # role -> synthetic provider spec
     with TileServer(SyntheticCity("synthetic7", "reference", size_px).tile_bytes) as ref_srv, \
             TileServer(SyntheticCity("synthetic7", "query", size_px).tile_bytes) as qry_srv:
         log(f"serving the synthetic city: reference {ref_srv.template()}  query {qry_srv.template()}")

@@ -77,6 +77,18 @@ def encode_png(rgb: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+def pyplot():
+    """``matplotlib.pyplot`` for writing figures without a screen: on the Agg backend, unless a
+    notebook's inline backend is in use (it too draws without a screen, and shows the figures)."""
+    import matplotlib
+
+    if "inline" not in matplotlib.get_backend():
+        matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
 def write_png(path: str | Path, rgb: np.ndarray) -> None:
     """Write an (H, W, 3|4) uint8 RGB array as a PNG file, atomically."""
     atomic_write_bytes(path, encode_png(rgb))

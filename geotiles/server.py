@@ -58,7 +58,7 @@ class FaultySource:
     often it was asked for), up to ``max_faults`` times per tile, with the next of :data:`FAULTS`:
     429 with and without Retry-After, 503, a reset connection, an answer slower than
     ``slow_s``, a truncated body, a corrupt image, an HTML page with 200. ``rate`` 1 and
-    ``max_faults`` None fail every request. Counts of requests and faults are kept.
+    ``max_faults`` None fail every request. Requests per tile (``asked``) and faults by kind are kept.
     """
 
     def __init__(self, source: Callable[[mercantile.Tile], bytes | None], rate: float = 0.3, seed: int = 0,
@@ -92,10 +92,6 @@ class FaultySource:
             "html": lambda: Reply(200, b"<html><body>Rate limit exceeded</body></html>",
                                   {"Content-Type": "text/html"}),
         }[kind]()
-
-    @property
-    def requests(self) -> int:
-        return sum(self.asked.values())
 
 
 #: What the server serves: a tile source (:mod:`geotiles.sources`), which may also answer a
@@ -168,10 +164,9 @@ class _Handler(BaseHTTPRequestHandler):
             self._send(body.status, body.body, body.headers)
         elif body is None:
             self._send(404, b"no tile here", {"Content-Type": "text/plain"})
-        elif sniff(body) not in _CONTENT_TYPES:  # a file that is no image is no tile
+        elif (ctype := _CONTENT_TYPES.get(sniff(body) or "")) is None:  # a file that is no image is no tile
             self._send(404, b"not an image", {"Content-Type": "text/plain"})
         else:
-            ctype = _CONTENT_TYPES[sniff(body)]
             self._send(200, body, {"Content-Type": ctype, "Cache-Control": "max-age=3600"})
 
     do_HEAD = do_GET

@@ -201,6 +201,12 @@ class Backbone:
         return json.loads(json.dumps({"backbone": self.name, "weights": self.weights,
                                       "preprocessing": self.preprocessing.to_dict()}))
 
+    def check_tap(self, tap: str) -> str:
+        """``tap`` if this backbone has that layer, else :class:`UnknownBackbone`."""
+        if tap not in self.taps:
+            raise UnknownBackbone(f"{self.name} has no layer {tap!r}: use one of {', '.join(self.taps)}")
+        return tap
+
     @torch.no_grad()
     def features(self, images: torch.Tensor, tap: str | None = None) -> torch.Tensor:
         """Feature maps (N, C, h, w) of uint8 RGB images (N, 3, H, W)."""
@@ -210,9 +216,8 @@ class Backbone:
     @torch.no_grad()
     def multi_features(self, images: torch.Tensor, taps: tuple[str, ...]) -> dict[str, torch.Tensor]:
         """Feature maps of several taps from one forward pass: {tap: (N, C, h, w)}."""
-        unknown = [t for t in taps if t not in self.taps]
-        if unknown:
-            raise UnknownBackbone(f"{self.name} has no tap {unknown[0]!r}: use one of {', '.join(self.taps)}")
+        for t in taps:
+            self.check_tap(t)
         x = self.preprocessing(images)
         if self.name == "vgg16":
             out = self.module(x, tuple(self.taps[t] for t in taps))

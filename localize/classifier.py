@@ -37,8 +37,6 @@ def _cache_path(patches: Path, backbone: Backbone, tap: str, view: int, seed: in
     """One cache file per patch file and way of computing: a rebuilt patch file replaces its
     cache rather than adding one (the patch file's identity is kept inside, see :func:`_source_id`)."""
     key = f"{json.dumps(backbone.describe(), sort_keys=True)}|{tap}|{view}|{seed}|{'pooled' if pooled else 'maps'}"
-    for old in patches.parent.glob(f".{patches.stem}.feat-*.npy"):  # the older, one-per-version caches
-        old.unlink(missing_ok=True)
     return patches.parent / f".{patches.stem}.feat-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
 
 
@@ -92,6 +90,8 @@ def backbone_features(backbone: Backbone, patches: str | Path | Sequence[str | P
         if cache:
             with atomic_output(path) as tmp:
                 np.savez(tmp, feats=feats, source=np.array(source))
+            for stale in patches.parent.glob(f".{patches.stem}.feat-*.npy"):  # older, one-per-version caches
+                stale.unlink(missing_ok=True)
     labels = full.labels
     if split is not None:
         sel = PatchDataset(patches, split=split)
@@ -398,11 +398,9 @@ def metrics(y_true: np.ndarray, y_pred: np.ndarray, classes: list[str]) -> dict:
 
 def plot_confusion(m: dict, path: str | Path, title: str = "") -> None:
     """A confusion-matrix PNG like the paper's Fig. 5 (rows: true district, columns: predicted)."""
-    import matplotlib
+    from geotiles.imaging import pyplot
 
-    if "inline" not in matplotlib.get_backend():  # a notebook keeps its own backend
-        matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     cm = np.array(m["confusion_matrix"], float)
     norm = cm / np.maximum(cm.sum(1, keepdims=True), 1)

@@ -277,11 +277,9 @@ def markdown_table(res: dict, title: str) -> str:
 
 def plot_errors(res: dict, path: str | Path) -> None:
     """A histogram PNG of the per-query errors (metres, log scale), retrieval and refined."""
-    import matplotlib
+    from geotiles.imaging import pyplot
 
-    if "inline" not in matplotlib.get_backend():  # a notebook keeps its own backend
-        matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     q = res["queries"]
     fig, ax = plt.subplots(figsize=(6.5, 4))

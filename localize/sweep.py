@@ -53,11 +53,9 @@ def sweep(reference_maps: Sequence[str | Path], query_maps: Sequence[str | Path]
 
 def plot_sweep(results: Sequence[dict], path: str | Path, title: str = "") -> None:
     """Accuracy against window size, one line per sweep (the paper's Fig. 3)."""
-    import matplotlib
+    from geotiles.imaging import pyplot
 
-    if "inline" not in matplotlib.get_backend():  # a notebook keeps its own backend
-        matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(6, 4))
     for r in results:

@@ -77,11 +77,9 @@ def read_track_csv(path: str | Path) -> list[FrameTrack]:
 
 def plot_errors(frames: list[FrameTrack], path: Path, title: str) -> None:
     """Error over time (fused and single-frame) and confidence, as PNG."""
-    import matplotlib
+    from geotiles.imaging import pyplot
 
-    if "inline" not in matplotlib.get_backend():  # a notebook keeps its own backend
-        matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     t = np.array([f.time_s for f in frames])
     fig, ax = plt.subplots(figsize=(9, 4), dpi=110)
@@ -115,11 +113,9 @@ def plot_map(frames: list[FrameTrack], maps: dict[str, str | Path], path: Path, 
              max_px: int = 400) -> None:
     """The true and estimated tracks over the reference maps (Web Mercator metres), with
     each district's outline and name."""
-    import matplotlib
+    from geotiles.imaging import pyplot
 
-    if "inline" not in matplotlib.get_backend():  # a notebook keeps its own backend
-        matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     boxes = []
     for p in maps.values():

@@ -58,10 +58,8 @@ def train_cmd(train_path, val_path, output, backbone, weights, tap, views, epoch
     check_output_path(output, overwrite)
     check_not_input(output, [train_path, val_path])
     b = load_backbone(backbone, weights)
-    if tap is not None and tap not in b.taps:
-        from localize.errors import UnknownBackbone
-
-        raise UnknownBackbone(f"{b.name} has no layer {tap!r}: use --tap {' or '.join(b.taps)}")
+    if tap is not None:
+        b.check_tap(tap)  # before any work
     clf, hist = train_classifier(b, train_path, val_path, tap=tap, views=views, epochs=epochs, lr=lr, seed=seed,
                                  fine_tune=fine_tune, tune_epochs=tune_epochs, progress=progress_printer(quiet))
     clf.save(output)
