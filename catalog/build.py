@@ -35,6 +35,8 @@ class Task:
     params: dict[str, Any]
     roles: list[str]
     run: Callable[[Path], dict[str, Any] | None]
+    #: on a cluster: the task cut into blocks (:class:`catalog.cluster.Blocks`), planned when called
+    blocks: Callable[[], Any] | None = None
 
 
 @dataclass
@@ -53,6 +55,10 @@ class BuildReport:
 LOCAL_PROVIDER = "file:"
 #: Windows and strides of the stages are given in pixels at this zoom and sized on the ground.
 WINDOW_ZOOM = 17
+#: On a cluster (:mod:`catalog.cluster`): tile rows per fetch block, windows per patch block (a
+#: store's blocks are those of its dense pass).
+FETCH_TILE_ROWS = 4
+PATCHES_PER_BLOCK = 256
 
 
 def ground_scale(map_path: Path) -> float:
@@ -79,6 +85,15 @@ def on_ground(map_path: Path, params: dict[str, Any], keys: tuple[str, ...]) -> 
     return out
 
 
+def mirrored(spec: str, mirror: str | None):
+    """The provider of ``spec``, or its ``mirror`` (a URL template) recorded and cached as ``spec``."""
+    from dataclasses import replace
+
+    from geotiles.providers import resolve_provider
+
+    return replace(resolve_provider(mirror), cache_name=spec) if mirror else resolve_provider(spec)
+
+
 def fetch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True, verify: bool = False,
                 mirrors: dict[str, str] | None = None) -> list[Task]:
     """The fetch stage: one district map per role, cut to the district's polygon.
@@ -86,14 +101,11 @@ def fetch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True, verify: b
     ``mirrors`` maps a provider spec to a URL template serving the same tiles (the demo's
     loopback servers, whose port changes from run to run): the tiles come from the mirror, and
     the artefact and the tile cache are recorded under the spec, so a rerun resumes."""
-    from dataclasses import replace
-
     from shapely.geometry import shape
 
     from geotiles.downloader import DownloadOptions
     from geotiles.files import cache_dir
     from geotiles.ingest import fetch
-    from geotiles.providers import resolve_provider
 
     tasks = []
     for role, provider in sorted(d.providers.items()):
@@ -108,13 +120,31 @@ def fetch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True, verify: b
         params = {"stage": "fetch", "provider": provider, "zoom": d.zoom, "geometry": d.geometry, "crop": True}
 
         def run(out: Path, provider=provider) -> dict[str, Any]:
-            mirror = (mirrors or {}).get(provider)
-            source = replace(resolve_provider(mirror), cache_name=provider) if mirror else provider
-            fetch(source, out, area=shape(d.geometry), zoom=d.zoom, crop=True, overwrite=True, quiet=quiet,
+            fetch(mirrored(provider, (mirrors or {}).get(provider)), out, area=shape(d.geometry), zoom=d.zoom, crop=True, overwrite=True, quiet=quiet,
                   options=DownloadOptions(cache_dir=cache_dir("tiles")))
             return projection_of(out)
 
-        tasks.append(Task(d.slug, f"{role}-map", path, params, ["data", role], run))
+        def blocks(out: Path = path, provider=provider):
+            from geotiles.ingest import fetch_band, fetch_bands, merge_bands, plan_fetch
+
+            from .cluster import Blocks
+
+            def plan():  # planned again where it runs: a plan holds the provider's tile source
+                from .cluster import worker_provider
+
+                return plan_fetch(worker_provider(provider, (mirrors or {}).get(provider)), out,
+                                  area=shape(d.geometry), zoom=d.zoom, crop=True, overwrite=True)
+
+            bands = fetch_bands(plan(), FETCH_TILE_ROWS)
+
+            def merge(parts: list[Path], summaries: list, final: Path) -> dict[str, Any]:
+                merge_bands(plan(), bands, parts, summaries)
+                return projection_of(final)
+
+            return Blocks(len(bands), lambda i, part: fetch_band(plan(), bands[i], part, DownloadOptions(
+                cache_dir=cache_dir("tiles"))), merge, ".tif")
+
+        tasks.append(Task(d.slug, f"{role}-map", path, params, ["data", role], run, blocks))
     return tasks
 
 
@@ -142,8 +172,24 @@ def patch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True) -> list[T
             write_patches([src], out, names=[d.slug], overwrite=True, **p)
             return None
 
+        def blocks(src=art.path, p=p):
+            from geotiles.patches import PatchOptions, patch_bands, planned, write_patch_band
+
+            from .cluster import Blocks
+
+            options = PatchOptions(**p)
+            with planned([src], [d.slug], options) as plan:
+                bands = patch_bands(plan.count, PATCHES_PER_BLOCK)
+
+            def merge(parts: list[Path], _: list, out: Path) -> None:
+                write_patches([src], out, names=[d.slug], overwrite=True, parts=parts, **p)
+                return None
+
+            return Blocks(len(bands), lambda i, part: write_patch_band([src], part, bands[i], options, [d.slug]),
+                          merge, ".h5")
+
         tasks.append(Task(d.slug, f"{role}-patches", cat.root / d.slug / f"{role}-patches.h5", params,
-                          ["data", role, "patches"], run))
+                          ["data", role, "patches"], run, blocks))
     return tasks
 
 
@@ -183,6 +229,18 @@ def classifier_tasks(cat: DistrictCatalog, districts: list[District], quiet: boo
     return [Task(None, "classifier", cat.root / name, params, ["model", "classifier"], run)]
 
 
+def stage_backbone(p: dict[str, Any], on_worker: bool = False):
+    """A stage's backbone (``p["backbone"]``, ``p["weights"]``): loaded, or on a cluster's worker
+    the one that worker already holds (:func:`catalog.cluster.worker_backbone`)."""
+    if on_worker:
+        from .cluster import worker_backbone
+
+        return worker_backbone(p["backbone"], p["weights"])
+    from localize.backbones import load_backbone
+
+    return load_backbone(p["backbone"], p["weights"])
+
+
 #: The index stage: a dense, compact feature store of each district's reference map.
 INDEX_PARAMS = {"backbone": DEFAULT_BACKBONE, "weights": "auto", "tap": "block4_pool", "window": 500, "stride": 50,
                 "mode": "dense", "descriptor": "compact"}
@@ -196,16 +254,30 @@ def index_tasks(cat: DistrictCatalog, d: District, quiet: bool = True) -> list[T
     p = on_ground(art.path, INDEX_PARAMS, ("window", "stride"))
     params = {"stage": "index", "map_sha256": art.sha256, **p}
 
-    def run(out: Path) -> None:
-        from localize.backbones import load_backbone
+    def run(out: Path, features: dict | None = None) -> None:
         from localize.featurestore import build_store
 
-        build_store(art.path, out, load_backbone(p["backbone"], p["weights"]), tap=p["tap"], window=p["window"],
-                    stride=p["stride"], mode=p["mode"], descriptor=p["descriptor"], district=d.slug, overwrite=True)
+        build_store(art.path, out, stage_backbone(p, features is not None), tap=p["tap"], window=p["window"],
+                    stride=p["stride"], mode=p["mode"], descriptor=p["descriptor"], district=d.slug, overwrite=True,
+                    features=features)
         return None
 
+    def blocks():
+        from localize.featurestore import read_store_blocks, store_blocks, write_store_block
+
+        from .cluster import Blocks
+
+        where = {"tap": p["tap"], "window": p["window"]}
+        cut = store_blocks(art.path, **where)
+
+        def merge(parts: list[Path], _: list, out: Path) -> None:
+            return run(out, read_store_blocks(art.path, parts, **where))
+
+        return Blocks(len(cut), lambda i, part: write_store_block(art.path, part, stage_backbone(p, True), cut[i],
+                                                                  **where), merge, ".npz")
+
     return [Task(d.slug, f"store-{p['tap']}", cat.root / d.slug / f"store-{p['tap']}.h5", params,
-                 ["data", "index"], run)]
+                 ["data", "index"], run, blocks if p["mode"] == "dense" else None)]
 
 
 #: The retrieval stage: jittered query-provider windows against every district's store.
@@ -234,36 +306,110 @@ def retrieval_tasks(cat: DistrictCatalog, districts: list[District], quiet: bool
     return [Task(None, "retrieval", cat.root / "retrieval.json", params, ["metadata", "evaluation"], run)]
 
 
+#: The city-index stage: one FAISS index over every district's reference windows.
+CITY_INDEX_PARAMS = {"backbone": DEFAULT_BACKBONE, "weights": "auto", "tap": "block4_pool", "window": 500,
+                     "stride": 50, "kind": "auto", "seed": 0}
+
+
+def city_index_tasks(cat: DistrictCatalog, districts: list[District], quiet: bool = True,
+                     backbone: str | None = None) -> list[Task]:
+    """One city index (``city-index-LAYER.h5``) of every district's reference map, coded with one codec."""
+    arts = [d.artefacts.get("reference-map") for d in districts]
+    if not districts or None in arts:
+        return []
+    p = CITY_INDEX_PARAMS
+    sized = [on_ground(a.path, p, ("window", "stride")) for a in arts]
+    params = {"stage": "city-index", **p, "districts": [d.slug for d in districts],
+              "maps_sha256": [a.sha256 for a in arts]}
+
+    def city_maps():
+        from localize.cityindex import CityMap
+
+        return [CityMap(d.slug, a.path, q["window"], q["stride"]) for d, a, q in zip(districts, arts, sized)]
+
+    def run(out: Path, features: dict | None = None) -> None:
+        from localize.cityindex import build_city_index
+
+        build_city_index(city_maps(), out, stage_backbone(p, features is not None), tap=p["tap"], kind=p["kind"],
+                         seed=p["seed"], features=features, overwrite=True)
+        return None
+
+    def blocks():
+        from localize.featurestore import read_store_blocks, store_blocks, write_store_block
+
+        from .cluster import Blocks
+
+        work = [(k, b) for k, (a, q) in enumerate(zip(arts, sized))
+                for b in store_blocks(a.path, tap=p["tap"], window=q["window"])]
+
+        def block(i: int, part: Path) -> int:
+            k, b = work[i]
+            write_store_block(arts[k].path, part, stage_backbone(p, True), b, tap=p["tap"],
+                              window=sized[k]["window"], only_tap=True)
+            return k
+
+        def merge(parts: list[Path], owners: list[int], out: Path) -> None:
+            features = {d.slug: read_store_blocks(a.path, [f for f, o in zip(parts, owners) if o == k],
+                                                  tap=p["tap"], window=q["window"])[p["tap"]]
+                        for k, (d, a, q) in enumerate(zip(districts, arts, sized))}
+            return run(out, features)
+
+        return Blocks(len(work), block, merge, ".npz")
+
+    return [Task(None, "city-index", cat.root / f"city-index-{p['tap']}.h5", params, ["data", "index"], run, blocks)]
+
+
 #: Stages in order; later capabilities add theirs here. A per-district stage maps one district
 #: to its tasks; a catalog stage (in CATALOG_STAGES) maps every district to tasks of the whole catalog.
 STAGES: dict[str, Callable[..., list[Task]]] = {"fetch": fetch_tasks, "patches": patch_tasks,
                                                 "classifier": classifier_tasks, "index": index_tasks,
-                                                "retrieval": retrieval_tasks}
-CATALOG_STAGES = {"classifier", "retrieval"}
+                                                "retrieval": retrieval_tasks, "city-index": city_index_tasks}
+CATALOG_STAGES = {"classifier", "retrieval", "city-index"}
+#: Stages built only when asked for (``--stage``): not part of a default build.
+OPTIONAL_STAGES = {"city-index"}
 
 
 def build(root: str | Path, *, stages: list[str] | None = None, jobs: int = 1, quiet: bool = True,
           log: Callable[[str], None] | None = None, districts: list[str] | None = None,
-          backbone: str | None = None, verify: bool = False, mirrors: dict[str, str] | None = None) -> BuildReport:
+          backbone: str | None = None, verify: bool = False, mirrors: dict[str, str] | None = None,
+          scheduler: str | None = None, workers: int | None = None, client: Any = None) -> BuildReport:
     """Build every stage (or ``stages``) for every district (or ``districts``) of the catalog at ``root``.
 
     ``backbone`` overrides the classifier stage's (``vgg16``, the paper's). A recorded file is
     trusted when its size and modification time are those recorded, and hashed (sha256)
     otherwise; ``verify`` hashes every file. A file that no longer matches is rebuilt.
     ``mirrors``: see :func:`fetch_tasks`.
+
+    ``scheduler`` (a ``dask.distributed`` address) or ``workers`` (a new ``LocalCluster`` of that
+    many processes) runs the tasks on a cluster, split into blocks (:mod:`catalog.cluster`); the
+    files are the same as a one-process build's (float features within float16 rounding), and
+    ``jobs`` is then unused. Without either, Dask is never imported. ``client``: a
+    ``distributed.Client`` already connected, used as is (and left open).
     """
+    if client is not None:
+        return _build(root, stages, jobs, log, districts, backbone, verify, mirrors, quiet, client)
+    if scheduler is not None or workers is not None:
+        from .cluster import cluster_client
+
+        with cluster_client(scheduler, workers) as client:
+            return _build(root, stages, jobs, log, districts, backbone, verify, mirrors, quiet, client)
+    return _build(root, stages, jobs, log, districts, backbone, verify, mirrors, quiet, None)
+
+
+def _build(root, stages, jobs, log, districts, backbone, verify, mirrors, quiet, client) -> BuildReport:
     t0 = time.perf_counter()
     unknown = [s for s in stages or [] if s not in STAGES]
     if unknown:
         raise UnknownStage(f"unknown stage {unknown[0]!r}: use {', '.join(STAGES)}")
     cat = DistrictCatalog.open(root)
-    names = stages or list(STAGES)
+    names = stages or [s for s in STAGES if s not in OPTIONAL_STAGES]
     report = BuildReport()
     lock = threading.Lock()
     for stage in names:
         tasks = []
         if stage in CATALOG_STAGES:
-            tasks.extend(STAGES[stage](cat, cat.districts(), quiet=quiet, backbone=backbone))
+            picked = [cat.district(s) for s in districts] if districts and stage in OPTIONAL_STAGES else cat.districts()
+            tasks.extend(STAGES[stage](cat, picked, quiet=quiet, backbone=backbone))
         else:
             for slug in districts or cat.slugs():
                 d = cat.district(slug)
@@ -277,9 +423,7 @@ def build(root: str | Path, *, stages: list[str] | None = None, jobs: int = 1, q
             else:
                 todo.append(t)
 
-        def do(task: Task) -> str:
-            interrupts.check()
-            projection = task.run(task.path)
+        def record(task: Task, projection: dict[str, Any] | None) -> str:
             with lock:
                 if task.slug is None:
                     cat.record_city(task.key, task.path, task.roles, {"parameters": task.params})
@@ -288,6 +432,10 @@ def build(root: str | Path, *, stages: list[str] | None = None, jobs: int = 1, q
                                projection=projection)
             return f"{task.slug or cat.root.name}/{task.key}"
 
+        def do(task: Task) -> str:
+            interrupts.check()
+            return record(task, task.run(task.path))
+
         first = len(report.built)
 
         def done(name: str) -> None:
@@ -295,6 +443,11 @@ def build(root: str | Path, *, stages: list[str] | None = None, jobs: int = 1, q
             if log:
                 log(f"[{stage}] {len(report.built) - first}/{len(todo)} {name}")
 
+        if client is not None:
+            from .cluster import run_tasks
+
+            run_tasks(client, todo, lambda task, projection: done(record(task, projection)))
+            continue
         if jobs <= 1:
             # in the main thread: an interrupt stops the running task itself (its temporary file
             # is removed) and never lands inside a pool's bookkeeping

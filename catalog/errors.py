@@ -41,3 +41,7 @@ class DistrictNotFound(CatalogError, KeyError):
 
 class CorruptCatalog(CatalogError, ValueError):
     """A catalog file that is not valid JSON or not a STAC document."""
+
+
+class ClusterError(CatalogError, ConnectionError):
+    """No Dask cluster at the given address, or dask.distributed not installed."""

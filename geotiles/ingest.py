@@ -13,7 +13,7 @@ import math
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import mercantile
@@ -268,14 +268,30 @@ def fetch(
                       max_missing=max_missing)
     if log and gsd_m is not None:
         log(f"resolution {gsd_m} m/px -> zoom {plan.zoom} ({plan.centre_gsd_m:.3f} m/px on the ground)")
-    summary = FetchSummary(path=str(plan.output), provider=plan.provider.name, zoom=plan.zoom, crs="EPSG:3857",
-                           width=plan.width, height=plan.height, transform=tuple(plan.transform)[:6],
-                           gsd_m=plan.centre_gsd_m, tiles_requested=plan.tiles.count)
+    summary = _summary_of(plan)
+
+    def mosaic(path: Path) -> None:
+        with tqdm(total=plan.tiles.count, disable=quiet, file=sys.stderr, unit="tile", desc="tiles") as bar:
+            _write_mosaic(plan, TileDownloader(plan.provider, options), path, summary, bar)
+
+    _finish(plan, summary, mosaic)
+    summary.seconds = time.perf_counter() - t_start
+    return summary
+
+
+def _summary_of(plan: FetchPlan) -> FetchSummary:
+    return FetchSummary(path=str(plan.output), provider=plan.provider.name, zoom=plan.zoom, crs="EPSG:3857",
+                        width=plan.width, height=plan.height, transform=tuple(plan.transform)[:6],
+                        gsd_m=plan.centre_gsd_m, tiles_requested=plan.tiles.count)
+
+
+def _finish(plan: FetchPlan, summary: FetchSummary, mosaic: Callable[[Path], None]) -> None:
+    """Write the plan's output atomically: ``mosaic(path)`` writes the EPSG:3857 mosaic (and counts
+    into ``summary``), then failures are checked and the mosaic warped and made a COG as asked."""
     warp = plan.crs is not None and plan.crs != WEB_MERCATOR
     with rasterio.Env(**WRITE_ENV), atomic_output(plan.output) as final, temp_folder(plan.output) as scratch:
         last = final if not (warp or plan.cog) else Path(scratch) / "mosaic.tif"
-        with tqdm(total=plan.tiles.count, disable=quiet, file=sys.stderr, unit="tile", desc="tiles") as bar:
-            _write_mosaic(plan, TileDownloader(plan.provider, options), last, summary, bar)
+        mosaic(last)
         _check_failures(summary, plan.max_missing)
         if warp:
             dst = final if not plan.cog else Path(scratch) / "warped.tif"
@@ -288,7 +304,74 @@ def fetch(
         if plan.cog:
             rasterio.shutil.copy(last, final, driver="COG", BLOCKSIZE="256", OVERVIEW_RESAMPLING="AVERAGE",
                                  BIGTIFF="IF_SAFER", NUM_THREADS="ALL_CPUS", **cog_options(plan.compress))
-    summary.seconds = time.perf_counter() - t_start
+
+
+# -- in bands, for a cluster: each band of tile rows fetched on its own, one writer merges them --
+
+def fetch_bands(plan: FetchPlan, tile_rows: int = 4) -> list[tuple[int, int]]:
+    """The plan's tile rows cut into bands of ``tile_rows``: (first, last + 1) tile ``y`` of each."""
+    if tile_rows < 1:
+        raise InvalidParameter(f"tile_rows must be >= 1, got {tile_rows}")
+    t = plan.tiles
+    return [(y, min(y + tile_rows, t.ymax + 1)) for y in range(t.ymin, t.ymax + 1, tile_rows)]
+
+
+def band_plan(plan: FetchPlan, band: tuple[int, int]) -> tuple[FetchPlan, int]:
+    """The plan of tile rows ``band`` (first, last + 1) alone, and the mosaic row where it starts."""
+    t, ts = plan.tiles, plan.provider.tile_size
+    y0, y1 = band
+    if not t.ymin <= y0 < y1 <= t.ymax + 1:
+        raise InvalidParameter(f"tile rows {band} are outside the plan's {t.ymin}-{t.ymax}")
+    col_shift, row_shift = plan.offset_px
+    r0 = max(0, (y0 - t.ymin) * ts - row_shift)
+    r1 = min(plan.height, (y1 - t.ymin) * ts - row_shift)
+    sub = replace(plan, tiles=TileRange(t.zoom, t.xmin, y0, t.xmax, y1 - 1),
+                  transform=plan.transform @ Affine.translation(0, r0), height=max(0, r1 - r0),
+                  offset_px=(col_shift, r0 - (y0 - t.ymin) * ts + row_shift), crs=None, cog=False)
+    return sub, r0
+
+
+def fetch_band(plan: FetchPlan, band: tuple[int, int], part: str | Path,
+               options: DownloadOptions | None = None) -> FetchSummary:
+    """Fetch the tiles of one band (:func:`fetch_bands`) into the GeoTIFF ``part`` (EPSG:3857,
+    pixels and mask, written atomically); returns its tile counts for :func:`merge_bands`."""
+    sub, _ = band_plan(plan, band)
+    summary = _summary_of(sub)
+    if sub.height < 1:
+        return summary
+    with rasterio.Env(**WRITE_ENV), atomic_output(part) as tmp:
+        with tqdm(disable=True) as bar:
+            _write_mosaic(sub, TileDownloader(sub.provider, options), tmp, summary, bar)
+    return summary
+
+
+def merge_bands(plan: FetchPlan, bands: list[tuple[int, int]], parts: list[Path],
+                summaries: list[FetchSummary]) -> FetchSummary:
+    """Write the plan's output from the band GeoTIFFs of :func:`fetch_band` (one writer): the same
+    pixels and mask as :func:`fetch`, then the same checks, warp and COG."""
+    t0 = time.perf_counter()
+    summary = _summary_of(plan)
+    for s in summaries:
+        for key in ("tiles_fetched", "tiles_cached", "tiles_missing", "tiles_failed", "masked_pixels"):
+            setattr(summary, key, getattr(summary, key) + getattr(s, key))
+        summary.errors.extend(s.errors[:10 - len(summary.errors)])
+
+    def mosaic(path: Path) -> None:
+        profile = rgb_profile(plan.width, plan.height, WEB_MERCATOR, plan.transform, plan.compress)
+        with rasterio.open(path, "w", **profile) as dst:
+            for band, part in zip(bands, parts):
+                sub, r0 = band_plan(plan, band)
+                if sub.height < 1:
+                    continue
+                with rasterio.open(part) as src:
+                    for row in range(0, src.height, 256):
+                        w = Window(0, row, src.width, min(256, src.height - row))
+                        at = Window(0, r0 + row, w.width, w.height)
+                        dst.write(src.read((1, 2, 3), window=w), window=at)
+                        dst.write_mask(src.dataset_mask(window=w), window=at)
+
+    _finish(plan, summary, mosaic)
+    summary.seconds = time.perf_counter() - t0
     return summary
 
 

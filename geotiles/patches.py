@@ -30,8 +30,8 @@ from __future__ import annotations
 
 import datetime as dt
 import time
-from collections.abc import Sequence
-from contextlib import ExitStack
+from collections.abc import Iterator, Sequence
+from contextlib import ExitStack, contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -213,6 +213,7 @@ def write_patches(
     resize: int | None = None,
     names: Sequence[str] | None = None,
     overwrite: bool = False,
+    parts: Sequence[str | Path] | None = None,
 ) -> PatchSummary:
     """Cut district maps into labelled windows and write them to one HDF5 file.
 
@@ -223,22 +224,18 @@ def write_patches(
     with a ``split_gap`` (px, default 0) between the bands. Windows with more than
     ``max_masked`` of masked pixels are skipped. ``names`` label the maps (default:
     :func:`geotiles.maps.default_district_name`).
+
+    ``parts``: band files of :func:`write_patch_band` holding every patch of this request in
+    order (a cluster's workers cut them): their pixels are copied instead of cut again, and the
+    file is the same as without them.
     """
     t0 = time.perf_counter()
     out = check_output_path(output, overwrite)
     options = PatchOptions(window, window_m, stride, stride_m, balance, jitter, seed, split, split_gap or 0,
                            max_masked, resize)
-    options.check()
-    if not maps:
-        raise InvalidParameter("no maps given")
-    with ExitStack() as stack:
-        opened = [stack.enter_context(DistrictMap(m)) for m in maps]
-        names = list(names) if names else [m.district_name for m in opened]
-        if len(names) != len(maps):
-            raise InvalidParameter(f"{len(names)} names for {len(maps)} maps")
-        plan = plan_patches(opened, names, options)
+    with planned(maps, names, options) as plan:
         with atomic_output(out) as tmp:
-            _write_hdf5(plan, tmp)
+            _write_hdf5(plan, tmp, None if parts is None else _read_parts(parts, plan.count))
     per: dict[str, int] = {}
     for m in plan.maps:
         per[m.name] = per.get(m.name, 0) + len(m.positions)
@@ -247,13 +244,83 @@ def write_patches(
                         time.perf_counter() - t0)
 
 
+@contextmanager
+def planned(maps: Sequence[str | Path], names: Sequence[str] | None, options: PatchOptions) -> Iterator[PatchPlan]:
+    """The maps opened and their windows chosen (:func:`plan_patches`), closed after the block."""
+    options.check()
+    if not maps:
+        raise InvalidParameter("no maps given")
+    with ExitStack() as stack:
+        opened = [stack.enter_context(DistrictMap(m)) for m in maps]
+        names = list(names) if names else [m.district_name for m in opened]
+        if len(names) != len(maps):
+            raise InvalidParameter(f"{len(names)} names for {len(maps)} maps")
+        yield plan_patches(opened, names, options)
+
+
+# -- in bands, for a cluster: workers cut consecutive windows (row bands of the grid), one writer merges --
+
+def patch_bands(count: int, per_band: int = 256) -> list[tuple[int, int]]:
+    """Patches 0..count cut into bands of ``per_band`` consecutive ones: (first, last + 1) of each.
+    Windows are chosen row by row, so a band is a band of rows of the map."""
+    if per_band < 1:
+        raise InvalidParameter(f"per_band must be >= 1, got {per_band}")
+    return [(k, min(k + per_band, count)) for k in range(0, count, per_band)]
+
+
+def _plan_windows(plan: PatchPlan) -> Iterator[np.ndarray]:
+    for mw in plan.maps:
+        if len(mw.positions):
+            for _, _, img, _ in mw.map.windows(mw.positions, plan.window, plan.size):
+                yield img
+
+
+def write_patch_band(maps: Sequence[str | Path], part: str | Path, band: tuple[int, int], options: PatchOptions,
+                     names: Sequence[str] | None = None) -> int:
+    """Cut patches ``band`` (first, last + 1, in the order :func:`write_patches` stores them) of the
+    request (``maps``, ``options``, ``names``) into the HDF5 file ``part`` (``/patches`` only,
+    written atomically); returns how many."""
+    k0, k1 = band
+    with planned(maps, names, options) as plan:
+        if not 0 <= k0 <= k1 <= plan.count:
+            raise InvalidParameter(f"patches {band} are outside the request's 0-{plan.count}")
+        with atomic_output(part) as tmp, h5py.File(tmp, "w") as h5:
+            size = plan.size
+            pd = h5.create_dataset("patches", (k1 - k0, size, size, 3), np.uint8, chunks=(1, size, size, 3),
+                                   compression="lzf")
+            k = 0
+            for mw in plan.maps:  # only the maps and windows that the band covers are read
+                n = len(mw.positions)
+                lo, hi = max(k0, k) - k, min(k1, k + n) - k
+                if lo < hi:
+                    for j, (_, _, img, _) in enumerate(mw.map.windows(mw.positions[lo:hi], plan.window, size)):
+                        pd[k + lo - k0 + j] = img
+                k += n
+    return k1 - k0
+
+
+def _read_parts(parts: Sequence[str | Path], count: int) -> Iterator[np.ndarray]:
+    sizes = []
+    for part in parts:
+        with h5py.File(part, "r") as h5:
+            sizes.append(len(h5["patches"]))
+    if sum(sizes) != count:
+        raise InvalidParameter(f"the band files hold {sum(sizes)} patches, the request {count}")
+    for part in parts:
+        with h5py.File(part, "r") as h5:
+            d = h5["patches"]
+            for i in range(len(d)):
+                yield d[i]
+
+
 _COLUMNS = (("label", np.int16), ("source", np.int16), ("row", np.int32), ("col", np.int32), ("x", np.float64),
             ("y", np.float64), ("cx", np.float64), ("cy", np.float64), ("lon", np.float64), ("lat", np.float64),
             ("split", np.int8))
 
 
-def _write_hdf5(plan: PatchPlan, path: Path) -> None:
-    """Write the plan's patches and their records to a new HDF5 file at ``path``."""
+def _write_hdf5(plan: PatchPlan, path: Path, images: Iterator[np.ndarray] | None = None) -> None:
+    """Write the plan's patches (cut from the maps, or ``images`` in order) and their records to a
+    new HDF5 file at ``path``."""
     n, size, win, o = plan.count, plan.size, plan.window, plan.options
     names = plan.district_names
     with h5py.File(path, "w") as h5:
@@ -272,9 +339,9 @@ def _write_hdf5(plan: PatchPlan, path: Path) -> None:
             for key, val in (("label", names.index(mw.name)), ("source", i), ("row", r), ("col", c), ("x", x),
                              ("y", y), ("cx", cx), ("cy", cy), ("lon", lon), ("lat", lat), ("split", mw.sides)):
                 cols[key][sl] = val
-            for j, (_, _, img, _) in enumerate(m.windows(pos, win, size)):
-                pd[k + j] = img
             k += len(pos)
+        for j, img in enumerate(_plan_windows(plan) if images is None else images):
+            pd[j] = img
         a = h5.attrs
         a["crs"] = plan.maps[0].map.crs.to_wkt()
         a["transforms"] = np.array([mw.map.transform.to_gdal() for mw in plan.maps])  # GDAL 6-tuples

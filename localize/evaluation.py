@@ -312,3 +312,45 @@ def write_evaluation(r: dict, path: str | Path) -> Path:
     plot_errors(res, path.with_suffix(".png"))
     atomic_write_text(path, dumps_json(res, indent=2) + "\n")
     return path
+
+
+def compare_city_routes(pairs: Sequence[tuple[str | Path, str | Path]], city_index: str | Path, backbone: Backbone,
+                        classifier, *, per_district: int = 20, seed: int = 0) -> dict:
+    """The two ways to search a city, on the same north-up query windows of every (store, query
+    map) pair: the city index at once (FAISS, and exact search over its codes), and the classifier
+    then its district's store. Retrieval only (no refinement): district accuracy, errors in
+    metres (geodesic, window centres), seconds per query, and the FAISS index's recall of the
+    exact top-1 and top-10 on these queries."""
+    from .cityindex import CityIndex
+
+    stores = [FeatureStore(s) for s, _ in pairs]
+    routes: dict[str, DistrictErrors] = {k: DistrictErrors() for k in ("city_faiss", "city_exact", "classifier")}
+    at1, at10 = [], []
+    with CityIndex(city_index) as city, Locator(stores, backbone, classifier, top_k=1) as loc:
+        for (_, qpath), store in zip(pairs, stores):
+            for pq in query_windows(qpath, store.grid.window_px, per_district, seed):
+                q = pq.image
+                tlon, tlat = q.centre_lonlat()
+                for name, exact in (("city_faiss", False), ("city_exact", True)):
+                    t0 = time.perf_counter()
+                    got = city.locate(q.rgb, q.gsd_m, backbone, 0.0, k=10, exact=exact)
+                    routes[name].seconds.append(time.perf_counter() - t0)
+                    routes[name].district_ok.append(got[0].district == store.district)
+                    routes[name].retrieval.append(float(geodesic_m(tlon, tlat, got[0].lon, got[0].lat)))
+                    if exact:
+                        exact_top = [g.window for g in got]
+                    else:
+                        faiss_top = [g.window for g in got]
+                at1.append(faiss_top[0] == exact_top[0])
+                at10.append(len(set(faiss_top) & set(exact_top)) / len(exact_top))
+                t0 = time.perf_counter()
+                best = loc.locate(q.rgb, q.gsd_m, 0.0)[0]
+                routes["classifier"].seconds.append(time.perf_counter() - t0)
+                routes["classifier"].district_ok.append(best.district == store.district)
+                routes["classifier"].retrieval.append(float(geodesic_m(tlon, tlat, best.lon, best.lat)))
+        index = {k: city.meta[k] for k in ("kind", "nlist", "nprobe", "train_windows", "recall_at_1", "recall_at_10")}
+        index["windows"] = len(city)
+    return {"per_district": per_district, "seed": seed, "queries": len(at1), "index": index,
+            "recall_vs_exact": {"at_1": float(np.mean(at1)), "at_10": float(np.mean(at10))},
+            "routes": {k: {**v.row(None, False), "seconds_per_query": float(np.mean(v.seconds))}
+                       for k, v in routes.items()}}

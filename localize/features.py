@@ -92,34 +92,63 @@ def dense_feature_maps(backbone: Backbone, m: DistrictMap, grid: Grid, taps: tup
     ``grid.cell`` is the coarsest tap's stride; a tap of stride ``grid.cell / f`` gets a map
     ``f`` times finer (cell (i, j) covers map pixels from ``(i, j) * grid.cell_map_px / f``).
     Computed in blocks of ``block_cells`` (coarse cells) with ``halo_cells`` of context on every
-    side, so memory stays bounded.
+    side (:func:`dense_blocks`, :func:`block_feature_maps`), so memory stays bounded.
     """
+    blocks = dense_blocks(m, grid, block_cells)
+    out: dict[str, np.ndarray] = {}
+    for k, block in enumerate(blocks):
+        place(out, block, block_feature_maps(backbone, m, grid, taps, block, halo_cells), grid.cells_of(m))
+        if progress:
+            progress(k + 1, len(blocks))
+    return out
+
+
+Block = tuple[int, int, int, int]
+
+
+def dense_blocks(m: DistrictMap, grid: Grid, block_cells: int = 40) -> list[Block]:
+    """The blocks of the dense pass over ``m``: (row0, row1, col0, col1) in coarse cells, equal in
+    size (a ragged last block would pay a whole halo for a sliver of map), row by row."""
     rows, cols = grid.cells_of(m)
     if rows < 1 or cols < 1:
         raise StoreError(f"{m.path} is smaller than one feature cell ({grid.cell_map_px:.1f} px)")
+    bh = -(-rows // -(-rows // block_cells))
+    bw = -(-cols // -(-cols // block_cells))
+    return [(r0, min(rows, r0 + bh), c0, min(cols, c0 + bw)) for r0 in range(0, rows, bh) for c0 in range(0, cols, bw)]
+
+
+def block_feature_maps(backbone: Backbone, m: DistrictMap, grid: Grid, taps: tuple[str, ...], block: Block,
+                       halo_cells: int = 2) -> dict[str, np.ndarray]:
+    """The features of one block of :func:`dense_blocks`, its halo cut off: {tap: (C, h, w) float16}
+    (``h, w`` the block's cells times the tap's refinement of the grid)."""
+    finer = _finer(grid, taps)
+    r0, r1, c0, c1 = block
+    rgb = grid.read(m, r0 - halo_cells, c0 - halo_cells, r1 - r0 + 2 * halo_cells, c1 - c0 + 2 * halo_cells)
+    out = {}
+    for t, f in backbone.multi_features(torch.from_numpy(rgb)[None], taps).items():
+        n, h0 = finer[t], halo_cells * finer[t]
+        out[t] = f[0].numpy()[:, h0:h0 + (r1 - r0) * n, h0:h0 + (c1 - c0) * n].astype(np.float16)
+    return out
+
+
+def place(maps: dict[str, np.ndarray], block: Block, feats: dict[str, np.ndarray], cells: tuple[int, int]) -> None:
+    """Put one block's features (:func:`block_feature_maps`) into the whole maps ``maps`` (created
+    on first use, ``cells`` = (rows, cols) of the whole map)."""
+    r0, r1, c0, c1 = block
+    for t, f in feats.items():
+        n = f.shape[1] // (r1 - r0)
+        if t not in maps:
+            maps[t] = np.zeros((f.shape[0], cells[0] * n, cells[1] * n), np.float16)
+        maps[t][:, r0 * n:r1 * n, c0 * n:c1 * n] = f
+
+
+def _finer(grid: Grid, taps: tuple[str, ...]) -> dict[str, int]:
     finer = {}
     for t in taps:
         if t not in TAP_STRIDE or grid.cell % TAP_STRIDE[t]:
             raise StoreError(f"tap {t} does not divide the store's cell of {grid.cell} network px")
         finer[t] = grid.cell // TAP_STRIDE[t]
-    out: dict[str, np.ndarray] = {}
-    # equal blocks: a ragged last block would pay a whole halo for a sliver of map
-    bh = -(-rows // -(-rows // block_cells))
-    bw = -(-cols // -(-cols // block_cells))
-    blocks = [(r0, c0) for r0 in range(0, rows, bh) for c0 in range(0, cols, bw)]
-    for k, (r0, c0) in enumerate(blocks):
-        r1, c1 = min(rows, r0 + bh), min(cols, c0 + bw)
-        rgb = grid.read(m, r0 - halo_cells, c0 - halo_cells, r1 - r0 + 2 * halo_cells, c1 - c0 + 2 * halo_cells)
-        feats = backbone.multi_features(torch.from_numpy(rgb)[None], taps)
-        for t, f in feats.items():
-            f, n = f[0].numpy(), finer[t]
-            if t not in out:
-                out[t] = np.zeros((f.shape[0], rows * n, cols * n), np.float16)
-            h0 = halo_cells * n
-            out[t][:, r0 * n:r1 * n, c0 * n:c1 * n] = f[:, h0:h0 + (r1 - r0) * n, h0:h0 + (c1 - c0) * n]
-        if progress:
-            progress(k + 1, len(blocks))
-    return out
+    return finer
 
 
 def patch_features(backbone: Backbone, m: DistrictMap, grid: Grid, tap: str, cells: np.ndarray,

@@ -45,7 +45,16 @@ from geotiles.samplers import MIN_WINDOW_PX
 from .backbones import Backbone, check_compatible
 from .descriptors import CompactCodec, box_pool, flat, pool_grid
 from .errors import PreprocessingMismatch, StoreError, UnknownBackbone
-from .features import Grid, dense_feature_maps, patch_features, window_cells
+from .features import (
+    Block,
+    Grid,
+    block_feature_maps,
+    dense_blocks,
+    dense_feature_maps,
+    patch_features,
+    place,
+    window_cells,
+)
 from .refine import REFINE_STRIDE, REFINE_TAP, ReferenceMap, RefineCodec
 from .registry import DESCRIPTORS, FAISS_KINDS, STORE_MODES, TAP_STRIDE
 
@@ -131,11 +140,12 @@ class DenseWindowFeatures:
     batch = 256
 
     def __init__(self, backbone: Backbone, m: DistrictMap, grid: Grid, tap: str, cells: np.ndarray, pool: int,
-                 progress: Progress | None = None) -> None:
+                 progress: Progress | None = None, maps: dict[str, np.ndarray] | None = None) -> None:
         self.cells, self.n, self.pool = cells, grid.window_cells, pool
-        taps = (tap, REFINE_TAP) if REFINE_TAP in backbone.taps and tap != REFINE_TAP else (tap,)
-        maps = dense_feature_maps(backbone, m, grid, taps,
-                                  progress=(lambda d, t: progress("dense pass (blocks)", d, t)) if progress else None)
+        if maps is None:
+            maps = dense_feature_maps(backbone, m, grid, store_taps(backbone, tap),
+                                      progress=(lambda d, t: progress("dense pass (blocks)", d, t)) if progress
+                                      else None)
         self.fmap = maps[tap]
         #: the map's block3 cells, from the same pass (refinement), or None for backbones without them
         self.refine_fmap = maps.get(REFINE_TAP)
@@ -179,10 +189,12 @@ def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, *,
                 window: int = 500, stride: int = 50, mode: str = "dense", descriptor: str = "compact",
                 input_px: int = 224, dims: int = 256, cell_dims: int = 32, grid: int = 7, max_masked: float = 0.05,
                 faiss_index: str | None = None, district: str | None = None, overwrite: bool = False,
-                progress: Progress | None = None) -> StoreSummary:
+                progress: Progress | None = None, features: dict[str, np.ndarray] | None = None) -> StoreSummary:
     """Describe every ``window`` px window of a district map at ``stride`` px and write a store.
 
-    ``district`` names it (default :attr:`geotiles.maps.DistrictMap.district_name`).
+    ``district`` names it (default :attr:`geotiles.maps.DistrictMap.district_name`). ``features``
+    (dense mode): the map's feature maps already computed, block by block on a cluster's workers
+    (:func:`store_blocks`, :func:`write_store_block`, :func:`read_store_blocks`).
     """
     t0 = time.perf_counter()
     o = StoreOptions(tap, window, stride, mode, descriptor, input_px, dims, cell_dims, grid, max_masked, faiss_index)
@@ -196,7 +208,7 @@ def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, *,
             raise StoreError(f"{map_path} holds no {window} px window with at most {max_masked:.0%} masked")
         source: WindowFeatures
         if mode == "dense":
-            source = DenseWindowFeatures(backbone, m, g, tap, cells, grid, progress)
+            source = DenseWindowFeatures(backbone, m, g, tap, cells, grid, progress, features)
         else:
             source = PatchWindowFeatures(backbone, m, g, tap, cells, grid)
         codec, fitted = _fit_codec(source, len(cells), o) if descriptor == "compact" else (None, {})
@@ -217,6 +229,54 @@ def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, *,
             dims_out, itemsize = _write_store(tmp, content, t0, progress)
     return StoreSummary(out, len(cells), dims_out, dims_out * itemsize, time.perf_counter() - t0,
                         stride_cells * g.cell_map_px)
+
+
+def store_taps(backbone: Backbone, tap: str) -> tuple[str, ...]:
+    """The taps a dense store pass computes: ``tap``, and the refinement's when the backbone has it."""
+    return (tap, REFINE_TAP) if REFINE_TAP in backbone.taps and tap != REFINE_TAP else (tap,)
+
+
+# -- the dense pass in blocks, for a cluster: each block on a worker, one writer builds the store --
+
+def store_blocks(map_path: str | Path, *, tap: str = "block4_pool", window: int = 500,
+                 input_px: int = 224) -> list[Block]:
+    """The blocks (row0, row1, col0, col1, in feature cells) of the dense pass a store of
+    ``map_path`` makes, in :func:`build_store`'s order."""
+    if tap not in TAP_STRIDE:
+        raise UnknownBackbone(f"unknown layer {tap!r}: use one of {', '.join(TAP_STRIDE)}")
+    with DistrictMap(map_path) as m:
+        return dense_blocks(m, Grid(window, input_px, TAP_STRIDE[tap]))
+
+
+def write_store_block(map_path: str | Path, part: str | Path, backbone: Backbone, block: Block, *,
+                      tap: str = "block4_pool", window: int = 500, input_px: int = 224,
+                      only_tap: bool = False) -> None:
+    """One block's features (every tap the store needs, or ``tap`` alone) to ``part`` (``.npz``,
+    written atomically)."""
+    o = StoreOptions(tap=tap, window=window, input_px=input_px)
+    taps = (tap,) if only_tap else store_taps(backbone, tap)
+    with DistrictMap(map_path) as m:
+        feats = block_feature_maps(backbone, m, o.grid_for(backbone), taps, block)
+    with atomic_output(part, ".npz") as tmp:
+        np.savez(tmp, block=np.array(block), **feats)
+
+
+def read_store_blocks(map_path: str | Path, parts: list[Path], *, tap: str = "block4_pool", window: int = 500,
+                      input_px: int = 224) -> dict[str, np.ndarray]:
+    """The whole feature maps from the block files of :func:`write_store_block` (every block once)."""
+    with DistrictMap(map_path) as m:
+        g = Grid(window, input_px, TAP_STRIDE[tap])
+        cells, want = g.cells_of(m), set(dense_blocks(m, g))
+    maps: dict[str, np.ndarray] = {}
+    got = set()
+    for part in parts:
+        with np.load(part) as z:
+            block = tuple(int(v) for v in z["block"])
+            place(maps, block, {k: z[k] for k in z.files if k != "block"}, cells)  # type: ignore[arg-type]
+            got.add(block)
+    if got != want:
+        raise StoreError(f"the block files of {map_path} hold {len(got)} of its {len(want)} blocks")
+    return maps
 
 
 @dataclass

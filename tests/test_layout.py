@@ -90,7 +90,8 @@ def test_no_import_cycles():
 
 @pytest.mark.parametrize("package, absent", [("geotiles", ("localize", "catalog", "torch")),
                                               ("localize.registry", ("catalog", "torch")),
-                                              ("catalog.cli", ("torch",))])
+                                              ("catalog.cli", ("torch", "dask", "distributed")),
+                                              ("catalog.build", ("torch", "dask", "distributed"))])
 def test_packages_import_on_their_own(package, absent):
     code = f"import sys, {package}; print(sorted({{m.split('.')[0] for m in sys.modules}} & {set(absent)!r}))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout

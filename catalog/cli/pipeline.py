@@ -101,19 +101,29 @@ def catalog_add(slug, root, name, bbox, geojson, reference, query, zoom):
 @click.command("build")
 @catalog_option
 @click.option("--stage", "stages", multiple=True, type=click.Choice(list(STAGES)),
-              help="Only these stages (repeatable) [default: all, in order].")
+              help="Only these stages (repeatable) [default: all but city-index, in order].")
 @click.option("--district", "districts", multiple=True, help="Only these districts (repeatable).")
 @jobs_option
 @backbone_option(help="Backbone of the classifier stage.")
 @click.option("--verify", is_flag=True,
               help="Hash every recorded file (sha256) instead of trusting unchanged size and modification time.")
+@click.option("--scheduler", metavar="ADDRESS",
+              help="Run on the dask.distributed cluster at this address (tcp://host:8786), block by block.")
+@click.option("--workers", type=click.IntRange(1, 256),
+              help="Run on a new local Dask cluster of this many worker processes, block by block.")
 @quiet_option
-def build_cmd(root, stages, districts, jobs, backbone, verify, quiet):
-    """Build every stage for every district of the catalog (skips what is up to date)."""
+def build_cmd(root, stages, districts, jobs, backbone, verify, scheduler, workers, quiet):
+    """Build every stage for every district of the catalog (skips what is up to date).
+
+    By default in this process (--jobs tasks at once); with --scheduler or --workers on a Dask
+    cluster, each map split into blocks, with the same results."""
     from ..build import build
 
+    if scheduler is not None and workers is not None:
+        raise click.UsageError("give --scheduler or --workers, not both")
     rep = build(root, stages=list(stages) or None, districts=list(districts) or None, jobs=jobs, quiet=True,
-                backbone=backbone, verify=verify, log=None if quiet else (lambda m: click.echo(m, err=True)))
+                backbone=backbone, verify=verify, log=None if quiet else (lambda m: click.echo(m, err=True)),
+                scheduler=scheduler, workers=workers)
     click.echo(rep.line())
 
 
