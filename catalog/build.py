@@ -6,6 +6,10 @@ whose artefact is recorded with the same parameters, and whose file is still
 there, is skipped: a second build does no work, and a build interrupted part
 way resumes where it stopped (a task's output is written to a temporary file
 and renamed, so an interrupt leaves nothing half-written).
+
+By default the tasks run in this process (``jobs`` at once, in threads). With a Dask cluster
+(``scheduler``, ``workers`` or ``client``) they run on its workers, each map split into blocks
+(:mod:`catalog.cluster`); the client still records every artefact itself.
 """
 
 from __future__ import annotations
