@@ -123,6 +123,7 @@ def test_cli_flight_errors(tmp_path, run_dus):
     assert code == 2 and "no frames" in err
 
 
+@pytest.mark.slow
 def test_flight_across_a_boundary_is_tracked(demo_flight):
     """The filter converges, stays within 50 m, and switches district within a few frames of
     the boundary."""
