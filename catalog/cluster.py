@@ -91,10 +91,6 @@ def worker_provider(spec: str, mirror: str | None = None):
     return mirrored(spec, mirror)
 
 
-def _merge(merge: Callable, results: list[Any], parts: list[Path], out: Path) -> dict[str, Any] | None:
-    return merge(parts, results, out)
-
-
 def run_tasks(client: Client, tasks: list[Task], done: Callable[[Task, dict[str, Any] | None], None]) -> None:
     """Run ``tasks`` on the cluster, blocks first, and call ``done(task, projection)`` on the client
     as each artefact is written. On any error or interrupt every task is cancelled and the part
@@ -115,8 +111,7 @@ def run_tasks(client: Client, tasks: list[Task], done: Callable[[Task, dict[str,
                 results = [client.submit(blocks.run, i, p, key=f"dus-{name}-block-{i}", pure=False)
                            for i, p in enumerate(parts)]
                 every.extend(results)
-                fut = client.submit(_merge, blocks.merge, results, parts, t.path, key=f"dus-{name}-merge",
-                                    pure=False)
+                fut = client.submit(blocks.merge, parts, results, t.path, key=f"dus-{name}-merge", pure=False)
             finals[fut] = n
             every.append(fut)
         for fut in as_completed(list(finals)):

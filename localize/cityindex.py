@@ -33,15 +33,15 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from geotiles.errors import InvalidParameter, first_line
+from geotiles.errors import InvalidParameter
 from geotiles.files import atomic_output, check_output_path
 from geotiles.maps import DistrictMap
 
-from .backbones import Backbone, check_compatible
+from .backbones import Backbone
 from .descriptors import CompactCodec
-from .errors import PreprocessingMismatch, StoreError
-from .features import Grid, dense_feature_maps, window_cells
-from .featurestore import CODEC_SAMPLE, DenseWindowFeatures, StoreOptions
+from .errors import StoreError
+from .features import Grid, dense_feature_maps, image_features, window_cells
+from .featurestore import CODEC_SAMPLE, DenseWindowFeatures, StoreOptions, check_file_backbone, read_hdf5
 
 FORMAT = "dus-city-index"
 VERSION = 1
@@ -207,22 +207,13 @@ class CityIndex:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        if not self.path.is_file():
-            raise StoreError(f"no city index at {self.path} (build one: dus build -c CATALOG --stage city-index)")
-        try:
-            with h5py.File(self.path, "r") as h5:
-                if h5.attrs.get("format") != FORMAT:
-                    raise StoreError(f"{self.path} is not a city index (no '{FORMAT}' format attribute)")
-                self.meta = {k: (v.item() if hasattr(v, "item") and np.ndim(v) == 0 else v) for k, v in h5.attrs.items()}
-                self.descriptors = h5["descriptors"][:].astype(np.float32)
-                self.district_of = h5["district"][:]
-                self.lon, self.lat = h5["lon"][:], h5["lat"][:]
-                self.codec = CompactCodec.from_arrays({k: v[()] for k, v in h5["codec"].items()})
-                raw = h5["faiss"][:]
-        except StoreError:
-            raise
-        except (OSError, KeyError, ValueError, TypeError) as exc:
-            raise StoreError(f"{self.path} is corrupt or truncated: {first_line(exc)}") from exc
+        with read_hdf5(self.path, FORMAT, "city index", "dus build -c CATALOG --stage city-index") as (h5, meta):
+            self.meta = meta
+            self.descriptors = h5["descriptors"][:].astype(np.float32)
+            self.district_of = h5["district"][:]
+            self.lon, self.lat = h5["lon"][:], h5["lat"][:]
+            self.codec = CompactCodec.from_arrays({k: v[()] for k, v in h5["codec"].items()})
+            raw = h5["faiss"][:]
         import faiss
 
         self.districts = [str(d) for d in self.meta["districts"]]
@@ -245,10 +236,7 @@ class CityIndex:
         return len(self.descriptors)
 
     def check_backbone(self, backbone: Backbone) -> None:
-        try:
-            check_compatible(self.backbone, backbone)
-        except PreprocessingMismatch as exc:
-            raise PreprocessingMismatch(f"{self.path.name}: {exc}") from None
+        check_file_backbone(self.path, self.backbone, backbone)
 
     def search(self, q: np.ndarray, k: int = 10, exact: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """The ``k`` best windows of each query code (R, D): (R, k) indices and cosines, best first."""
@@ -261,18 +249,26 @@ class CityIndex:
         i = np.argsort(-s, axis=1)[:, :k]
         return i, np.take_along_axis(s, i, 1)
 
-    def locate(self, image: np.ndarray, gsd_m: float, backbone: Backbone, heading_deg: float | None = 0.0, *,
-               k: int = 10, exact: bool = False) -> list[CityMatch]:
-        """The ``k`` best windows of the whole city for a query image (H, W, 3) uint8 of ``gsd_m``
-        ground metres per pixel, its top pointing to ``heading_deg`` (clockwise from north)."""
-        import torch
-
+    def encode(self, image: np.ndarray, gsd_m: float, backbone: Backbone, heading_deg: float | None = 0.0) -> np.ndarray:
+        """The city code (1, D) float32 of a query image (H, W, 3) uint8 of ``gsd_m`` ground metres
+        per pixel, its top pointing to ``heading_deg`` (clockwise from north): one forward pass."""
         from .locate import to_network
 
         self.check_backbone(backbone)
         view = to_network(image, gsd_m, self, heading_deg)  # type: ignore[arg-type]
-        f = backbone.features(torch.from_numpy(np.ascontiguousarray(view.transpose(2, 0, 1)))[None],
-                              str(self.meta["tap"])).numpy()
-        idx, score = self.search(self.codec.encode(f).astype(np.float32), k, exact)
+        return self.codec.encode(image_features(backbone, view[None], str(self.meta["tap"]))).astype(np.float32)
+
+    def matches(self, code: np.ndarray, k: int = 10, exact: bool = False) -> list[CityMatch]:
+        """The ``k`` best windows of the whole city for one code of :meth:`encode`."""
+        idx, score = self.search(code, k, exact)
         return [CityMatch(self.districts[int(self.district_of[i])], float(self.lon[i]), float(self.lat[i]),
                           float(s), int(i)) for i, s in zip(idx[0], score[0]) if i >= 0]
+
+    def locate(self, image: np.ndarray, gsd_m: float, backbone: Backbone, heading_deg: float | None = 0.0, *,
+               k: int = 10, exact: bool = False) -> list[CityMatch]:
+        """The ``k`` best windows of the whole city for a query image (see :meth:`encode`)."""
+        return self.matches(self.encode(image, gsd_m, backbone, heading_deg), k, exact)
+
+    def recall_vs_exact(self, codes: np.ndarray, k: int = 10) -> tuple[float, float]:
+        """:func:`recall_vs_exact` of this index for query ``codes`` (R, D)."""
+        return recall_vs_exact(self._faiss, self.descriptors, codes, k)

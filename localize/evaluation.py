@@ -325,32 +325,30 @@ def compare_city_routes(pairs: Sequence[tuple[str | Path, str | Path]], city_ind
 
     stores = [FeatureStore(s) for s, _ in pairs]
     routes: dict[str, DistrictErrors] = {k: DistrictErrors() for k in ("city_faiss", "city_exact", "classifier")}
-    at1, at10 = [], []
+    codes = []
     with CityIndex(city_index) as city, Locator(stores, backbone, classifier, top_k=1) as loc:
         for (_, qpath), store in zip(pairs, stores):
             for pq in query_windows(qpath, store.grid.window_px, per_district, seed):
                 q = pq.image
                 tlon, tlat = q.centre_lonlat()
+                t0 = time.perf_counter()
+                codes.append(city.encode(q.rgb, q.gsd_m, backbone, 0.0))
+                encoded = time.perf_counter() - t0
                 for name, exact in (("city_faiss", False), ("city_exact", True)):
                     t0 = time.perf_counter()
-                    got = city.locate(q.rgb, q.gsd_m, backbone, 0.0, k=10, exact=exact)
-                    routes[name].seconds.append(time.perf_counter() - t0)
+                    got = city.matches(codes[-1], k=10, exact=exact)
+                    routes[name].seconds.append(encoded + time.perf_counter() - t0)  # both: one forward pass
                     routes[name].district_ok.append(got[0].district == store.district)
                     routes[name].retrieval.append(float(geodesic_m(tlon, tlat, got[0].lon, got[0].lat)))
-                    if exact:
-                        exact_top = [g.window for g in got]
-                    else:
-                        faiss_top = [g.window for g in got]
-                at1.append(faiss_top[0] == exact_top[0])
-                at10.append(len(set(faiss_top) & set(exact_top)) / len(exact_top))
                 t0 = time.perf_counter()
                 best = loc.locate(q.rgb, q.gsd_m, 0.0)[0]
                 routes["classifier"].seconds.append(time.perf_counter() - t0)
                 routes["classifier"].district_ok.append(best.district == store.district)
                 routes["classifier"].retrieval.append(float(geodesic_m(tlon, tlat, best.lon, best.lat)))
+        at1, at10 = city.recall_vs_exact(np.concatenate(codes))
         index = {k: city.meta[k] for k in ("kind", "nlist", "nprobe", "train_windows", "recall_at_1", "recall_at_10")}
         index["windows"] = len(city)
-    return {"per_district": per_district, "seed": seed, "queries": len(at1), "index": index,
-            "recall_vs_exact": {"at_1": float(np.mean(at1)), "at_10": float(np.mean(at10))},
+    return {"per_district": per_district, "seed": seed, "queries": len(codes), "index": index,
+            "recall_vs_exact": {"at_1": at1, "at_10": at10},
             "routes": {k: {**v.row(None, False), "seconds_per_query": float(np.mean(v.seconds))}
                        for k, v in routes.items()}}

@@ -28,7 +28,8 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -384,6 +385,32 @@ def faiss_index_bytes(x: np.ndarray, kind: str, inner_product: bool) -> np.ndarr
     return faiss.serialize_index(index)
 
 
+@contextmanager
+def read_hdf5(path: Path, fmt: str, kind: str, how: str) -> Iterator[tuple[h5py.File, dict]]:
+    """An HDF5 file of format ``fmt`` (a ``kind`` of file that ``how`` builds) opened for reading,
+    with its attributes as plain values; a missing, foreign, corrupt or truncated file (also one
+    whose datasets the block fails to read) is a :class:`StoreError`."""
+    if not path.is_file():
+        raise StoreError(f"no {kind} at {path} (build one: {how})")
+    try:
+        with h5py.File(path, "r") as h5:
+            if h5.attrs.get("format") != fmt:
+                raise StoreError(f"{path} is not a {kind} (no '{fmt}' format attribute)")
+            yield h5, {k: (v.item() if hasattr(v, "item") and np.ndim(v) == 0 else v) for k, v in h5.attrs.items()}
+    except StoreError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError) as exc:
+        raise StoreError(f"{path} is corrupt or truncated: {first_line(exc)}") from exc
+
+
+def check_file_backbone(path: Path, described: dict, backbone: Backbone) -> None:
+    """Refuse ``backbone`` for a file made with another (``described``: its recorded description)."""
+    try:
+        check_compatible(described, backbone)
+    except PreprocessingMismatch as exc:
+        raise PreprocessingMismatch(f"{path.name}: {exc}") from None
+
+
 class FeatureStore:
     """A feature store opened for search (a context manager).
 
@@ -393,29 +420,20 @@ class FeatureStore:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        if not self.path.is_file():
-            raise StoreError(f"no feature store at {self.path} (build one: dus index MAP.tif -o {self.path.name})")
-        try:
-            with h5py.File(self.path, "r") as h5:
-                if h5.attrs.get("format") != FORMAT:
-                    raise StoreError(f"{self.path} is not a feature store (no '{FORMAT}' format attribute)")
-                self.meta = {k: (v.item() if hasattr(v, "item") and np.ndim(v) == 0 else v) for k, v in h5.attrs.items()}
-                self.descriptors = h5["descriptors"][:].astype(np.float32)
-                self.cells = h5["cells"][:]
-                self.x, self.y = h5["x"][:], h5["y"][:]
-                self.lon, self.lat = h5["lon"][:], h5["lat"][:]
-                self.codec = CompactCodec.from_arrays({k: v[()] for k, v in h5["codec"].items()}) if "codec" in h5 else None
-                raw = h5["faiss"][:] if "faiss" in h5 else None
-                self.refine_codec = (RefineCodec.from_arrays({k: h5["refine"][k][()] for k in ("mean", "proj")})
-                                     if "refine" in h5 else None)
-                #: the map's encoded block3 cells (refinement), None in stores without them
-                self.reference = (ReferenceMap(h5["refine"]["cells"][:], float(self.meta["refine_cell_px"]),
-                                               h5["refine"]["valid"][:].astype(np.float32) / 255)
-                                  if "refine" in h5 else None)
-        except StoreError:
-            raise
-        except (OSError, KeyError, ValueError, TypeError) as exc:
-            raise StoreError(f"{self.path} is corrupt or truncated: {first_line(exc)}") from exc
+        with read_hdf5(self.path, FORMAT, "feature store", f"dus index MAP.tif -o {self.path.name}") as (h5, meta):
+            self.meta = meta
+            self.descriptors = h5["descriptors"][:].astype(np.float32)
+            self.cells = h5["cells"][:]
+            self.x, self.y = h5["x"][:], h5["y"][:]
+            self.lon, self.lat = h5["lon"][:], h5["lat"][:]
+            self.codec = CompactCodec.from_arrays({k: v[()] for k, v in h5["codec"].items()}) if "codec" in h5 else None
+            raw = h5["faiss"][:] if "faiss" in h5 else None
+            self.refine_codec = (RefineCodec.from_arrays({k: h5["refine"][k][()] for k in ("mean", "proj")})
+                                 if "refine" in h5 else None)
+            #: the map's encoded block3 cells (refinement), None in stores without them
+            self.reference = (ReferenceMap(h5["refine"]["cells"][:], float(self.meta["refine_cell_px"]),
+                                           h5["refine"]["valid"][:].astype(np.float32) / 255)
+                              if "refine" in h5 else None)
         if len({len(self.descriptors), len(self.cells), len(self.x)}) != 1:
             raise StoreError(f"{self.path} is inconsistent: datasets of different lengths")
         self.backbone = json.loads(self.meta["backbone"])
@@ -458,10 +476,7 @@ class FeatureStore:
 
     def check_backbone(self, backbone: Backbone) -> None:
         """Refuse a query made with another backbone or preprocessing than the store's."""
-        try:
-            check_compatible(self.backbone, backbone)
-        except PreprocessingMismatch as exc:
-            raise PreprocessingMismatch(f"{self.path.name}: {exc}") from None
+        check_file_backbone(self.path, self.backbone, backbone)
 
     def upper_left_px(self, k: np.ndarray | int) -> np.ndarray:
         """Upper-left map pixel (col, row) of window ``k``."""
