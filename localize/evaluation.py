@@ -201,7 +201,7 @@ def _evaluate_district(loc: Locator, store: FeatureStore, query_map: str | Path,
         errs.queries.append({
             "query": q.name, "error_m": props["error_m"], "retrieval_error_m": errs.retrieval[-1],
             "refined": best.refined, "confidence": best.confidence, "support": best.support,
-            "true_heading_deg": pq.true_heading_deg, "heading_deg": best.heading_deg,
+            "structure": best.structure, "source": best.source, "true_heading_deg": pq.true_heading_deg, "heading_deg": best.heading_deg,
             "heading_error_deg": heading_error, "true_scale": q.gsd_m / pq.told_gsd_m, "scale": best.scale,
             "district": best.district, "true_district": store.district,
         })

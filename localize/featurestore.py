@@ -10,11 +10,13 @@ HDF5 layout (one store per district map)::
     /refine/cells  (D, R, C) float16  the map's encoded block3 cells, for refinement (VGG16 stores)
     /refine/valid  (R, C) uint8   each cell's share of valid map pixels (255: all)
     /refine/mean, /refine/proj        their whitened PCA (see :mod:`localize.refine`)
+    /structure/re, /structure/im  (R, C) float16  the map's orientation field (see :mod:`localize.structure`)
+    /structure/valid  (R, C) uint8  each field cell's share of valid map pixels (255: all)
     /faiss         (B,)  uint8    a serialised FAISS index (optional)
     attrs: format, version, district, backbone (JSON: name, weights, preprocessing), tap,
            window_px, input_px, cell, stride_cells, stride_px, mode, descriptor, crs (WKT),
            transform (GDAL order), width, height, ground_m_per_px, map, seconds, refine_tap,
-           refine_cell_px (map px per refinement cell)
+           refine_cell_px (map px per refinement cell), structure_cell_px (map px per field cell)
 
 Window ``k`` covers map pixels from ``cells[k] * cell_map_px`` for ``window_px``;
 ``stride_px`` is the requested stride rounded to whole feature cells.
@@ -58,9 +60,10 @@ from .features import (
 )
 from .refine import REFINE_STRIDE, REFINE_TAP, ReferenceMap, RefineCodec
 from .registry import DESCRIPTORS, FAISS_KINDS, STORE_MODES, TAP_STRIDE
+from .structure import StructureMap, describe_map
 
 FORMAT = "dus-feature-store"
-VERSION = 2  # 2: the refinement cells
+VERSION = 3  # 2: the refinement cells; 3: the orientation field
 #: Cells sampled to learn the refinement codec.
 REFINE_SAMPLE = 50_000
 #: Windows whose codes train the compact descriptor's projections.
@@ -225,7 +228,10 @@ def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, *,
         refine = _encode_refinement(source.refine_fmap, g, m) if source.refine_fmap is not None else None
         if refine is not None:
             meta.update(refine_tap=REFINE_TAP, refine_cell_px=refine[2])
-        content = StoreContent(source, cells, codec, fitted, o, meta, np.stack([cx, cy, lon, lat]), refine)
+        structure = describe_map(m, window)
+        meta["structure_cell_px"] = structure.cell_px
+        content = StoreContent(source, cells, codec, fitted, o, meta, np.stack([cx, cy, lon, lat]), refine,
+                               structure)
         with atomic_output(out) as tmp:
             dims_out, itemsize = _write_store(tmp, content, t0, progress)
     return StoreSummary(out, len(cells), dims_out, dims_out * itemsize, time.perf_counter() - t0,
@@ -293,6 +299,7 @@ class StoreContent:
     meta: dict
     centres: np.ndarray
     refine: tuple[RefineCodec, np.ndarray, float, np.ndarray] | None = None
+    structure: StructureMap | None = None
 
 
 def _encode_refinement(fmap: np.ndarray, g: Grid, m: DistrictMap,
@@ -356,6 +363,13 @@ def _write_store(path: Path, c: StoreContent, t0: float, progress: Progress | No
             grp["valid"] = c.refine[3]
             for k, v in c.refine[0].to_arrays().items():
                 grp[k] = v
+        if c.structure is not None:
+            grp = h5.create_group("structure")
+            f = c.structure.field
+            chunks = (min(256, f.shape[0]), min(256, f.shape[1]))
+            grp.create_dataset("re", data=f.real.astype(np.float16), chunks=chunks)
+            grp.create_dataset("im", data=f.imag.astype(np.float16), chunks=chunks)
+            grp["valid"] = np.round(c.structure.valid * 255).astype(np.uint8)
         if c.options.faiss_index:
             h5["faiss"] = faiss_index_bytes(dset[:].astype(np.float32), c.options.faiss_index, codec is not None)
             meta["faiss"] = c.options.faiss_index
@@ -434,6 +448,11 @@ class FeatureStore:
             self.reference = (ReferenceMap(h5["refine"]["cells"][:], float(self.meta["refine_cell_px"]),
                                            h5["refine"]["valid"][:].astype(np.float32) / 255)
                               if "refine" in h5 else None)
+            #: the map's orientation field (structure search), None in stores before version 3
+            self.structure = (StructureMap((h5["structure"]["re"][:] + 1j * h5["structure"]["im"][:]).astype(np.complex64),
+                                           h5["structure"]["valid"][:].astype(np.float32) / 255,
+                                           float(self.meta["structure_cell_px"]))
+                              if "structure" in h5 else None)
         if len({len(self.descriptors), len(self.cells), len(self.x)}) != 1:
             raise StoreError(f"{self.path} is inconsistent: datasets of different lengths")
         self.backbone = json.loads(self.meta["backbone"])
@@ -457,6 +476,7 @@ class FeatureStore:
     def close(self) -> None:
         self.descriptors = np.zeros((0, 0), np.float32)
         self.reference = None
+        self.structure = None
         self._faiss = None
 
     def __len__(self) -> int:

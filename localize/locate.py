@@ -6,11 +6,14 @@
    heading, headings within a tolerance, or the whole circle; and scales within a GSD
    tolerance); one forward pass per pose gives both the retrieval descriptor and the
    refinement cells. The poses' best windows are pooled and thinned to distinct places
-   (non-maximum suppression), ``top_k`` of them kept as candidates.
+   (non-maximum suppression), ``top_k`` of them kept as candidates. With ``refine``, stores
+   with an orientation field add up to ``top_k`` more: the highest peaks of the query's
+   field correlated over the whole map at every pose (:mod:`localize.structure`).
 3. ``refine``: each candidate's query cells are searched over the store's reference
    cells within a margin of two strides around it (:mod:`localize.refine`); a peak on the
    edge of that search is "not found here". Candidates are ranked by their *support*, the
-   peak's margin over its rivals plus a little of the retrieval score; the best one's
+   peak's margin over its rivals plus a little of the retrieval score and of the structure
+   correlation where the candidate ends; the best one's
    heading and scale residuals are then estimated on finer poses around it, and its
    *confidence* (from the margin, in [0, 1)) is reported.
 """
@@ -33,14 +36,17 @@ from .errors import QueryError, StoreError
 from .featurestore import FeatureStore
 from .queries import QueryImage
 from .refine import FINE_TAP, REFINE_TAP, fine_search
+from .structure import CELLS_PER_WINDOW, query_template
 
 #: Headings tried when none is given, and the widest step inside a heading tolerance (degrees).
 ROTATION_STEP_DEG = 15.0
 TOLERANCE_STEP_DEG = 7.5
 #: Scales tried inside a GSD tolerance, this far apart.
 SCALE_STEP = 0.05
-#: Weight of the retrieval cosine in a candidate's support (beside its peak margin).
+#: Weights of the retrieval cosine and of the structure correlation in a candidate's support
+#: (beside its peak margin).
 SCORE_WEIGHT = 0.1
+STRUCTURE_WEIGHT = 0.5
 #: Margin at which confidence reaches 1 - 1/e.
 MARGIN_SCALE = 0.02
 #: Map px each quadrant is searched around (a 5 degree turn moves a quadrant 11 px in a 500 px window).
@@ -95,10 +101,12 @@ class Candidate:
     col: float  # window upper-left, map pixels
     row: float
     heading_deg: float  # where the image's top points (estimated when a tolerance was searched)
-    score: float  # retrieval cosine
+    score: float  # retrieval cosine (of the nearest store window, for a structure candidate)
     rank: int
     refined: bool
     scale: float = 1.0  # estimated GSD factor: the image's ground metres per pixel are gsd_m * scale
+    source: str = "descriptor"  # what proposed it: "descriptor" or "structure"
+    structure: float | None = None  # the orientation fields' correlation where it lies (structure stores)
     support: float | None = None
     confidence: float | None = None
     peak: float | None = None
@@ -374,6 +382,8 @@ class _DistrictSearch:
         if not fitting:
             to_network(image, gsd_m * poses[0].scale, store, poses[0].heading_deg)
         self.poses, self.probability = fitting, probability
+        self._structure: list[np.ndarray] = []  # structure correlation per pose, when the store has a field
+        self._kernels: dict[int, dict] = {}  # per pose: its query cells' transforms (see refine.correlate)
         stride = float(store.meta["stride_px"])
         self.search_px = loc.search_px if loc.search_px is not None else 2 * stride
         self.nms_px = loc.nms_px if loc.nms_px is not None else 3 * stride
@@ -398,8 +408,11 @@ class _DistrictSearch:
     def run(self) -> list[Candidate]:
         st = self.store
         feats = self._features(self._views(self.poses), self.taps)
-        idx, score = st.search(st.encode(feats[st.meta["tap"]].numpy()), max(4 * self.loc.top_k, 20))
+        codes = st.encode(feats[st.meta["tap"]].numpy())
+        idx, score = st.search(codes, max(4 * self.loc.top_k, 20))
         cands = self._distinct(idx, score)
+        if st.structure is not None and self.loc.refine:  # places to verify: only refinement can
+            cands += self._structure_candidates(cands, codes)
         if self.loc.refine:
             codec = st.refine_codec
             qcells = [codec.encode(f) for f in feats[REFINE_TAP]]
@@ -479,6 +492,40 @@ class _DistrictSearch:
                 break
         return kept
 
+    def _structure_candidates(self, found: list[Candidate], codes: np.ndarray) -> list[Candidate]:
+        """Up to ``top_k`` places where the query's orientation field correlates best with the
+        map's at any pose, none within ``nms_px`` of another candidate or of ``found``; each
+        scored by the query's descriptor (at its pose) against the nearest store window. Every
+        candidate's structure correlation is recorded."""
+        st, sm = self.store, self.store.structure
+        self._structure = [sm.scores(query_template(to_network(self.image, self.gsd_m * p.scale, st, p.heading_deg,
+                                                               size=CELLS_PER_WINDOW))) for p in self.poses]
+        pool = sorted(((pk.score, v, pk) for v, s in enumerate(self._structure)
+                       for pk in sm.peaks(s, self.loc.top_k, self.nms_px)), key=lambda t: -t[0])
+        added: list[Candidate] = []
+        half = st.grid.window_px / 2
+        for _, v, pk in pool:
+            if len(added) == self.loc.top_k:
+                break
+            if any(math.hypot(pk.col - c.col, pk.row - c.row) < self.nms_px for c in found + added):
+                continue
+            x, y = st.georef.window_centre(pk.col, pk.row, st.grid.window_px)
+            lon, lat = st.georef.lonlat(pk.col + half, pk.row + half)
+            k = int(np.argmin((st.x - x) ** 2 + (st.y - y) ** 2))
+            p = self.poses[v]
+            added.append(Candidate(st.district, float(x), float(y), float(lon), float(lat), pk.col, pk.row,
+                                   p.heading_deg, float(st.descriptors[k] @ codes[v]), 0, False, scale=p.scale,
+                                   source="structure", district_probability=self.probability,
+                                   retrieved_lon=float(lon), retrieved_lat=float(lat), _view=v))
+        for c in found + added:
+            c.structure = self._structure_at(c)
+        return added
+
+    def _structure_at(self, c: Candidate) -> float | None:
+        """The structure correlation of the candidate's window at its pose (None off the valid map)."""
+        v = self.store.structure.at(self._structure[c._view], c.col, c.row)
+        return v if math.isfinite(v) else None
+
     def _near_poses(self, v: int) -> list[int]:
         """The poses next to pose ``v`` on the grid of poses (one heading and one scale step either
         side), itself included."""
@@ -493,14 +540,17 @@ class _DistrictSearch:
         heading and scale."""
         best, view = None, 0
         for v in self._near_poses(c._view):
-            m = self.store.reference.search(qcells[v], c.col, c.row, self.search_px)
+            m = self.store.reference.search(qcells[v], c.col, c.row, self.search_px, self._kernels.setdefault(v, {}))
             if m is not None and not m.border and (best is None or m.peak > best.peak):
                 best, view = m, v
         if best is not None:
             c._view, c.heading_deg, c.scale = view, self.poses[view].heading_deg, self.poses[view].scale
             c.peak, c.refined = best.peak, True
-            c.support, c.confidence = best.margin + SCORE_WEIGHT * c.score, confidence(best.margin)
             self._place(c, best.col, best.row)
+            c.support, c.confidence = best.margin + SCORE_WEIGHT * c.score, confidence(best.margin)
+            if self._structure:
+                c.structure = self._structure_at(c)
+                c.support += STRUCTURE_WEIGHT * (c.structure or 0.0)
 
     def _place(self, c: Candidate, col: float, row: float) -> None:
         """Move a candidate's window to upper-left (col, row) map px."""

@@ -78,13 +78,19 @@ class Match:
     border: bool
 
 
-def correlate(region: torch.Tensor, query: torch.Tensor) -> np.ndarray:
+def correlate(region: torch.Tensor, query: torch.Tensor, kernels: dict | None = None) -> np.ndarray:
     """Sum over channels of the cross-correlation of ``query`` (C, h, w) at every offset where it
     lies inside ``region`` (C, H, W): (H - h + 1, W - w + 1), by FFT (a large kernel over a small
-    search is many times faster so than as a convolution)."""
+    search is many times faster so than as a convolution). ``kernels`` keeps the query's
+    transform by FFT size, for a query searched in many regions."""
     (_, hh, ww), (_, h, w) = region.shape, query.shape
     size = (_fft_size(hh), _fft_size(ww))
-    prod = (torch.fft.rfft2(region, s=size) * torch.fft.rfft2(torch.flip(query, (1, 2)), s=size)).sum(0)
+    kernel = kernels.get(size) if kernels is not None else None
+    if kernel is None:
+        kernel = torch.fft.rfft2(torch.flip(query, (1, 2)), s=size)
+        if kernels is not None:
+            kernels[size] = kernel
+    prod = (torch.fft.rfft2(region, s=size) * kernel).sum(0)
     return torch.fft.irfft2(prod, s=size)[h - 1:hh, w - 1:ww].numpy()
 
 
@@ -124,9 +130,11 @@ class ReferenceMap:
         return int(self.cells.shape[1]), int(self.cells.shape[2])
 
     @torch.no_grad()
-    def search(self, query: torch.Tensor, col: float, row: float, margin_px: float) -> Match | None:
+    def search(self, query: torch.Tensor, col: float, row: float, margin_px: float,
+               kernels: dict | None = None) -> Match | None:
         """Find the encoded query map (dims, h, w) within ``margin_px`` map px of the window at
-        upper-left (``col``, ``row``) map px; None if no offset fits inside the map."""
+        upper-left (``col``, ``row``) map px; None if no offset fits inside the map. ``kernels``:
+        see :func:`correlate`."""
         h, w = query.shape[1:]
         m = max(1, int(np.ceil(margin_px / self.cell_px)))
         r0, c0 = int(round(row / self.cell_px)) - m, int(round(col / self.cell_px)) - m
@@ -135,7 +143,7 @@ class ReferenceMap:
         if a1 - a0 < h or b1 - b0 < w:
             return None
         region = torch.from_numpy(self.cells[:, a0:a1, b0:b1].astype(np.float32))
-        s = correlate(region, query) / (h * w)
+        s = correlate(region, query, kernels) / (h * w)
         ok = self.valid[a0:a1, b0:b1].astype(np.float64)
         sat = np.pad(ok, ((1, 0), (1, 0))).cumsum(0).cumsum(1)
         share = (sat[h:, w:] - sat[:-h, w:] - sat[h:, :-w] + sat[:-h, :-w]) / (h * w)

@@ -52,6 +52,25 @@ def test_town_classification_with_spatial_split(town_maps, tmp_path, gsd_m):
     assert hist["val_accuracy"] >= 0.4, hist["val_accuracy"]
 
 
+def test_naip_structure_search_across_dates(shared_data):
+    """The orientation field alone (no network) finds 2020 windows on the 2010 map."""
+    from localize.evaluation import query_windows
+    from localize.structure import describe_map, query_template
+
+    naip = shared_data / "naip"
+    with DistrictMap(naip / "m_4709963_se_14_1_20100629.tif") as m:
+        sm = describe_map(m, 100)  # 500 m windows: one cell per 5 m pixel
+        assert sm.cell_px == 1 and sm.shape == m.shape
+        errs = []
+        for pq in query_windows(naip / "m_4709963_se_14_1_20200831.tif", 100, 30, seed=3):
+            best = sm.peaks(sm.scores(query_template(pq.image.rgb)), 1, 20)[0]
+            col, row = m.georef.px(*pq.image.centre_lonlat())
+            errs.append(float(np.hypot(best.col + 50 - col, best.row + 50 - row)) * m.gsd_m)
+    errs = np.array(errs)
+    # measured here: 95.8% within 100 m over seeds 3-5 (120 queries), 5.7 m median (whole 5 m cells)
+    assert np.mean(errs <= 100) >= 0.85 and np.median(errs) <= 10, np.round(errs)
+
+
 @pytest.mark.slow
 def test_naip_cross_date_retrieval(shared_data, tmp_path):
     from localize.evaluation import Protocol, evaluate_retrieval
@@ -69,6 +88,7 @@ def test_naip_cross_date_retrieval(shared_data, tmp_path):
     # fields repeat and some lakes grew between the dates, so a few queries land far away
     assert r["retrieval"]["median_m"] <= 30, r
     assert r["refined"]["median_m"] <= 5 and r["refined"]["recall_10m"] >= 0.7, r
+    assert r["refined"]["recall_100m"] >= 0.9, r  # 97.5% over 120 queries: structure candidates
     assert np.isfinite(r["refined"]["mean_m"])
     # turned to random headings, given exactly: sqrt(2)-wide queries
     r = evaluate_retrieval([(s.path, query_map)], b, per_district=10, refine=True, seed=1,

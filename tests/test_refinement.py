@@ -55,7 +55,7 @@ def test_search_finds_the_offset_and_refuses_a_peak_on_its_edge():
 
 def test_store_keeps_refinement_cells(store300, heliopolis):
     with h5py.File(store300) as h5:
-        assert h5.attrs["version"] == 2 and h5.attrs["refine_tap"] == "block3_conv3"
+        assert h5.attrs["version"] == 3 and h5.attrs["refine_tap"] == "block3_conv3"
         cells, valid = h5["refine/cells"], h5["refine/valid"]
         assert cells.dtype == np.float16 and cells.shape[0] == 64 and valid.shape == cells.shape[1:]
         assert (valid[:] == 255).all()  # the synthetic map has no masked pixels

@@ -19,6 +19,7 @@ from localize.features import Grid, dense_features, patch_features
 from localize.featurestore import FeatureStore, build_store
 from localize.locate import Locator, to_network
 from localize.queries import gsd_from_camera
+from localize.structure import describe_map
 
 
 @pytest.fixture(scope="module")
@@ -57,6 +58,46 @@ def test_store_layout_and_records(store, maps):
         assert (x, y) == pytest.approx((st.x[k], st.y[k]))
         d = np.linalg.norm(st.descriptors, axis=1)
         assert np.allclose(d, 1, atol=1e-2)
+
+
+def test_store_keeps_the_orientation_field(store, maps):
+    with h5py.File(store) as h5:
+        assert h5.attrs["structure_cell_px"] == 5.0  # 100 cells across a 500 px window
+        re, valid = h5["structure/re"], h5["structure/valid"]
+        assert re.dtype == np.float16 and re.shape == valid.shape == (154, 154)  # ceil(768 / 5)
+        assert (valid[:153, :153] == 255).all() and (valid[153] < 255).all()  # the last cells reach past the map
+    with FeatureStore(store) as st, DistrictMap(maps["reference"]) as m:
+        fresh = describe_map(m, 500)
+        assert np.abs(st.structure.field - fresh.field).max() < 2e-3  # float16 on disk
+        assert st.structure.cell_px == fresh.cell_px
+
+
+def test_structure_candidates_join_the_descriptor_ones(store, maps, vgg, tmp_path):
+    img, gsd, lon, lat = cut(maps["query"], 200, 210)
+    with FeatureStore(store) as st, Locator([st], vgg, top_k=3, refine=True) as loc:
+        cands = loc.locate(img, gsd, heading_deg=0)
+        assert {c.source for c in cands} == {"descriptor", "structure"}
+        assert 3 < len(cands) <= 6
+        best = cands[0]
+        assert geodesic_m(lon, lat, best.lon, best.lat) < 10 and best.structure > 0.3
+        # every candidate scored by both: the structure where it ended, the descriptor's cosine
+        assert all(c.structure is None or -1 <= c.structure <= 1 for c in cands)
+        assert all(np.isfinite(c.score) for c in cands)
+        assert loc.locate(img, gsd, heading_deg=0)[0].to_dict() == best.to_dict()  # deterministic
+        # without refinement there is nothing to verify a structure peak with: descriptors only
+        plain = Locator([st], vgg, top_k=3).locate(img, gsd, heading_deg=0)
+        assert {c.source for c in plain} == {"descriptor"} and len(plain) == 3
+    # a store made before version 3 has no field: it still refines, on descriptor candidates
+    old = tmp_path / "v2.h5"
+    old.write_bytes(store.read_bytes())
+    with h5py.File(old, "a") as h5:
+        del h5["structure"]
+        h5.attrs["version"] = 2
+    with FeatureStore(old) as st, Locator([st], vgg, top_k=3, refine=True) as loc:
+        assert st.structure is None
+        cands = loc.locate(img, gsd, heading_deg=0)
+        assert {c.source for c in cands} == {"descriptor"} and cands[0].structure is None
+        assert geodesic_m(lon, lat, cands[0].lon, cands[0].lat) < 10
 
 
 def test_query_cut_from_reference_is_found_in_place(store, maps, vgg):
@@ -210,6 +251,7 @@ def test_cli_locate_writes_rfc7946(store, maps, tmp_path, run_dus):
     p = point["properties"]
     assert p["refined"] and p["error_m"] == pytest.approx(float(geodesic_m(truth[0], truth[1], lon, lat)), abs=0.01)
     assert p["error_m"] < 10
+    assert p["source"] in ("descriptor", "structure") and -1 <= p["structure"] <= 1
     # north-up, the upper-left corner is off by as much as the centre
     assert p["upper_left_error_m"] == pytest.approx(p["error_m"], abs=1.5)
     ring = poly["geometry"]["coordinates"][0]
