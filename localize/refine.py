@@ -106,6 +106,12 @@ def _fft_size(n: int) -> int:
         n += 1
 
 
+def window_sums(a: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Sums of ``a`` (H, W) over every (h, w) window, (H - h + 1, W - w + 1), by a summed-area table."""
+    sat = np.pad(a, ((1, 0), (1, 0))).cumsum(0).cumsum(1)
+    return sat[h:, w:] - sat[:-h, w:] - sat[h:, :-w] + sat[:-h, :-w]
+
+
 def _parabola(a: float, b: float, c: float) -> float:
     """Offset in [-0.5, 0.5] of the peak of a parabola through (-1, a), (0, b), (1, c)."""
     den = a - 2 * b + c
@@ -144,9 +150,7 @@ class ReferenceMap:
             return None
         region = torch.from_numpy(self.cells[:, a0:a1, b0:b1].astype(np.float32))
         s = correlate(region, query, kernels) / (h * w)
-        ok = self.valid[a0:a1, b0:b1].astype(np.float64)
-        sat = np.pad(ok, ((1, 0), (1, 0))).cumsum(0).cumsum(1)
-        share = (sat[h:, w:] - sat[:-h, w:] - sat[h:, :-w] + sat[:-h, :-w]) / (h * w)
+        share = window_sums(self.valid[a0:a1, b0:b1].astype(np.float64), h, w) / (h * w)
         s = np.where(share >= MIN_VALID, s, -np.inf)
         if not np.isfinite(s).any():
             return None

@@ -26,6 +26,8 @@ from rasterio.windows import Window
 
 from geotiles.maps import DistrictMap
 
+from .refine import window_sums
+
 #: Field cells across one store window.
 CELLS_PER_WINDOW = 100
 #: Cells trimmed from each side of a query's field (its gradients there see past the view).
@@ -85,8 +87,8 @@ class StructureMap:
             rows, cols = self.shape
             size = (cv2.getOptimalDFTSize(rows + h), cv2.getOptimalDFTSize(cols + w))
             spectrum = torch.fft.fft2(torch.from_numpy(np.ascontiguousarray(self.field, np.complex64)), s=size)
-            energy = _box_sums(np.abs(self.field).astype(np.float64) ** 2, h, w)
-            share = _box_sums(self.valid.astype(np.float64), h, w) / (h * w)
+            energy = window_sums(np.abs(self.field).astype(np.float64) ** 2, h, w)
+            share = window_sums(self.valid.astype(np.float64), h, w) / (h * w)
             self._spectra[(h, w)] = (spectrum, np.sqrt(np.maximum(energy, 1e-9)), share)
         return self._spectra[(h, w)]
 
@@ -123,12 +125,6 @@ class StructureMap:
         if not (0 <= i < scores.shape[0] and 0 <= j < scores.shape[1]):
             return float("-inf")
         return float(scores[i, j])
-
-
-def _box_sums(a: np.ndarray, h: int, w: int) -> np.ndarray:
-    """Sums of ``a`` over every (h, w) window, (rows - h + 1, cols - w + 1)."""
-    sat = np.pad(a, ((1, 0), (1, 0))).cumsum(0).cumsum(1)
-    return sat[h:, w:] - sat[:-h, w:] - sat[h:, :-w] + sat[:-h, :-w]
 
 
 def structure_cell_px(window_px: int) -> float:
