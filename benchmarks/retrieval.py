@@ -77,8 +77,8 @@ def refinement(b, tmp: Path, store_path: Path, ref: Path, qry: Path, n: int) -> 
 
 def side_by_side(b, store_path: Path, ref_map: Path, query_map: Path, n: int, seed: int = 0) -> dict:
     """Refined, north-up queries (seeded random windows of the query map), located by this
-    project's refinement and by the previous one (``legacy_refinement.py``), in turns: seconds
-    per query and errors (metres) of each."""
+    project's refinement (its default fine stage, and at ``--fine-scale 2``) and by the previous
+    one (``legacy_refinement.py``), in turns: seconds per query and errors (metres) of each."""
     from legacy_refinement import legacy_locate
 
     from geotiles.geodesy import geodesic_m
@@ -87,24 +87,27 @@ def side_by_side(b, store_path: Path, ref_map: Path, query_map: Path, n: int, se
     from localize.locate import Locator
 
     out = {"queries": n, "seed": seed}
-    with FeatureStore(store_path) as st, Locator([st], b, refine=True) as loc, DistrictMap(ref_map) as ref:
+    with FeatureStore(store_path) as st, DistrictMap(ref_map) as ref, Locator([st], b, refine=True) as loc, \
+            Locator([st], b, refine=True, fine_scale=2.0) as loc2:
         qs = list(query_windows(query_map, st.grid.window_px, n, seed))
-        loc.locate(qs[0].image.rgb, qs[0].told_gsd_m, 0.0)  # warm up both
+        for w in (loc, loc2):  # warm up all three
+            w.locate(qs[0].image.rgb, qs[0].told_gsd_m, 0.0)
         legacy_locate(st, b, ref, qs[0].image.rgb, qs[0].told_gsd_m)
-        times: dict[str, list[float]] = {"new": [], "previous": []}
-        errs: dict[str, list[float]] = {"new": [], "previous": []}
+        times: dict[str, list[float]] = {"new": [], "new_fine_scale_2": [], "previous": []}
+        errs: dict[str, list[float]] = {k: [] for k in times}
         for pq in qs:
             q = pq.image
             tlon, tlat = q.centre_lonlat()
-            t = time.perf_counter()
-            c = loc.locate(q.rgb, pq.told_gsd_m, 0.0)[0]
-            times["new"].append(time.perf_counter() - t)
-            errs["new"].append(float(geodesic_m(tlon, tlat, c.lon, c.lat)))
+            for k, w in (("new", loc), ("new_fine_scale_2", loc2)):
+                t = time.perf_counter()
+                c = w.locate(q.rgb, pq.told_gsd_m, 0.0)[0]
+                times[k].append(time.perf_counter() - t)
+                errs[k].append(float(geodesic_m(tlon, tlat, c.lon, c.lat)))
             t = time.perf_counter()
             lon, lat = legacy_locate(st, b, ref, q.rgb, pq.told_gsd_m)
             times["previous"].append(time.perf_counter() - t)
             errs["previous"].append(float(geodesic_m(tlon, tlat, lon, lat)))
-    for k in ("new", "previous"):
+    for k in times:
         e = np.array(errs[k])
         out[k] = {"seconds_per_query": round(float(np.median(times[k])), 3), "median_m": round(float(np.median(e)), 2),
                   "p90_m": round(float(np.percentile(e, 90)), 1), "recall_10m": round(float(np.mean(e <= 10)), 3),

@@ -211,20 +211,23 @@ def _evaluate_district(loc: Locator, store: FeatureStore, query_map: str | Path,
 
 def evaluate_retrieval(pairs: Sequence[tuple[str | Path, str | Path]], backbone: Backbone, *, per_district: int = 20,
                        top_k: int = 10, refine: bool = True, seed: int = 0, classifier=None,
-                       protocol: Protocol = Protocol(), log: Callable[[str], None] | None = None) -> dict:
+                       protocol: Protocol = Protocol(), fine_scale: float | None = None,
+                       log: Callable[[str], None] | None = None) -> dict:
     """Evaluate (store, query map) pairs; returns per-district figures, per-query records and the
-    predictions as GeoJSON."""
+    predictions as GeoJSON. ``fine_scale``: see :class:`~localize.locate.Locator`."""
     protocol.check()
     stores = [FeatureStore(s) for s, _ in pairs]
-    res: dict = {"districts": {}, "top_k": top_k, "refine": refine, "per_district": per_district, "seed": seed,
+    res: dict = {"districts": {}, "top_k": top_k, "refine": refine, "fine_scale": fine_scale,
+                 "per_district": per_district, "seed": seed,
                  "two_stage": classifier is not None, "protocol": asdict(protocol)}
     everything = DistrictErrors()
     # with a classifier, the district is chosen among every store; without, each query is
     # searched in its own district's store (the paper's second stage)
-    shared = Locator(stores, backbone, classifier, top_k=top_k, refine=refine) if classifier is not None else None
+    kw = {"top_k": top_k, "refine": refine, "fine_scale": fine_scale}
+    shared = Locator(stores, backbone, classifier, **kw) if classifier is not None else None
     try:
         for (_, qpath), store in zip(pairs, stores):
-            loc = shared or Locator([store], backbone, top_k=top_k, refine=refine)
+            loc = shared or Locator([store], backbone, **kw)
             try:
                 errs = _evaluate_district(loc, store, qpath, per_district=per_district, seed=seed, refine=refine,
                                           protocol=protocol)

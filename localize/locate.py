@@ -14,7 +14,9 @@
    edge of that search is "not found here". Candidates are ranked by their *support*, the
    peak's margin over its rivals plus a little of the retrieval score and of the structure
    correlation where the candidate ends; the best one's
-   heading and scale residuals are then estimated on finer poses around it, and its
+   heading and scale residuals are then estimated on finer poses around it, its position is
+   finished by the *fine stage* (the query's maps against the reference map's, read around it:
+   block2 at the store's scale, or block3 at twice it when a wide search was made), and its
    *confidence* (from the margin, in [0, 1)) is reported.
 """
 
@@ -35,11 +37,12 @@ from .backbones import Backbone
 from .errors import QueryError, StoreError
 from .featurestore import FeatureStore
 from .queries import QueryImage
-from .refine import FINE_TAP, REFINE_TAP, fine_search
+from .refine import REFINE_TAP, fine_search, fine_tap
 from .structure import CELLS_PER_WINDOW, query_template
 
-#: Headings tried when none is given, and the widest step inside a heading tolerance (degrees).
-ROTATION_STEP_DEG = 15.0
+#: Headings tried when none is given (the refinement's block3 match fades beyond about 5 degrees
+#: off: 10 degree steps leave at most 5), and the widest step inside a heading tolerance (degrees).
+ROTATION_STEP_DEG = 10.0
 TOLERANCE_STEP_DEG = 7.5
 #: Scales tried inside a GSD tolerance, this far apart.
 SCALE_STEP = 0.05
@@ -55,6 +58,11 @@ QUADRANT_SEARCH_PX = 24.0
 TURN_FIT_PX = 3.0
 #: Forward passes at once (bounds memory when many poses are tried).
 BATCH = 8
+#: The fine stage's scale (times the store's network scale) when several poses are searched: a
+#: turned view has lost detail to its interpolation, and deeper maps at twice the scale match what
+#: is left best. It costs two passes of about 450 px to block3 (a north-up query takes 3x as long
+#: with it), small beside a wide search's passes; one pose keeps 1.
+WIDE_FINE_SCALE = 2.0
 
 
 @dataclass(frozen=True)
@@ -197,12 +205,18 @@ class Locator:
         Map px searched around each candidate, and the distance below which two candidates
         are the same place [defaults: two and three store strides].
     fine:
-        With ``refine``, end with the fine stage (block2 maps read from the reference map).
+        With ``refine``, end with the fine stage (maps read from the reference map around the best).
+    fine_scale:
+        The fine stage's network scale, times the store's (1 to 4; see
+        :func:`localize.refine.fine_tap`) [default: 1 for one pose, :data:`WIDE_FINE_SCALE` when
+        a heading or GSD tolerance, or the whole circle, is searched].
     """
 
     def __init__(self, stores: list[FeatureStore], backbone: Backbone, classifier=None, *, top_k: int = 10,
                  refine: bool = False, unsure: float = 0.6, search_px: float | None = None,
-                 nms_px: float | None = None, fine: bool = True) -> None:
+                 nms_px: float | None = None, fine: bool = True, fine_scale: float | None = None) -> None:
+        if fine_scale is not None:
+            fine_tap(fine_scale)  # checks the range
         if not stores:
             raise StoreError("no feature store given")
         if refine and REFINE_TAP not in backbone.taps:
@@ -215,7 +229,7 @@ class Locator:
         self.stores = {s.district: s for s in stores}
         self.backbone, self.classifier = backbone, classifier
         self.top_k, self.refine, self.unsure = top_k, refine, unsure
-        self.search_px, self.nms_px, self.fine = search_px, nms_px, fine
+        self.search_px, self.nms_px, self.fine, self.fine_scale = search_px, nms_px, fine, fine_scale
         self._cls_backbone = classifier.backbone() if classifier is not None else None
         self._maps: dict[str, DistrictMap | None] = {}
 
@@ -302,7 +316,7 @@ class Locator:
         # never narrower than a retrieval candidate's search: the margin (and so the confidence)
         # needs rivals beyond the peak's own cells to mean what it means there
         ds.search_px = max(radius_m / float(st.meta["ground_m_per_px"]), 2 * float(st.meta["stride_px"]))
-        feats = ds._features(ds._views(ds.poses), (REFINE_TAP, FINE_TAP))
+        feats = ds._features(ds._views(ds.poses), ds.taps[1:])
         col, row = _upper_left(st, lon, lat)
         x, y = st.georef.window_centre(col, row, st.grid.window_px)
         c = Candidate(district, float(x), float(y), float(lon), float(lat), col, row, ds.poses[0].heading_deg, 0.0, 1,
@@ -315,7 +329,7 @@ class Locator:
         ds.turn(c, qcells)
         # a small residual leaves the fine stage's view as it is (no second forward pass)
         small = abs((c.heading_deg - pose[0] + 180) % 360 - 180) < 2 and abs(c.scale / pose[1] - 1) < 0.02
-        ds._fine(c, feats[FINE_TAP], reuse=small)
+        ds._fine(c, feats, reuse=small)
         return c
 
     def footprint(self, c: Candidate) -> dict:
@@ -387,7 +401,11 @@ class _DistrictSearch:
         stride = float(store.meta["stride_px"])
         self.search_px = loc.search_px if loc.search_px is not None else 2 * stride
         self.nms_px = loc.nms_px if loc.nms_px is not None else 3 * stride
-        self.taps = (store.meta["tap"], REFINE_TAP, FINE_TAP) if loc.refine else (store.meta["tap"],)
+        self.fine_scale = loc.fine_scale or (WIDE_FINE_SCALE if len(poses) > 1 else 1.0)
+        self.fine_tap = fine_tap(self.fine_scale)
+        # at the store's scale the fine stage's maps come from the poses' own forward pass
+        own = (self.fine_tap,) if self.fine_scale == 1 else ()
+        self.taps = (store.meta["tap"], REFINE_TAP, *own) if loc.refine else (store.meta["tap"],)
         headings = sorted({p.heading_deg for p in self.poses})
         scales = sorted({p.scale for p in self.poses})
         self._heading_step = (min((b - a) % 360 for a, b in zip(headings, headings[1:] + headings[:1]))
@@ -422,7 +440,7 @@ class _DistrictSearch:
             if found:
                 best = max(found, key=lambda c: c.support)
                 self._residuals(best)
-                self._fine(best, feats[FINE_TAP])
+                self._fine(best, feats)
         return cands
 
     def turn(self, best: Candidate, qcells: torch.Tensor) -> bool:
@@ -457,20 +475,28 @@ class _DistrictSearch:
         best.scale = float(best.scale * stretch)
         return True
 
-    def _fine(self, best: Candidate, fine_maps: torch.Tensor, reuse: bool = False) -> None:
-        """Metres: the best candidate's position from block2 maps, within two refinement cells, read
-        from the store's reference map (skipped when the map is gone or the pose was re-estimated)."""
+    def _fine(self, best: Candidate, feats: dict[str, torch.Tensor], reuse: bool = False) -> None:
+        """Metres: the best candidate's position from :attr:`fine_tap` maps of the query at its
+        (estimated) pose and of the store's reference map read around it at :attr:`fine_scale`,
+        within two refinement cells (skipped when the map is gone). ``feats``: the poses' own
+        maps, used at scale 1 when the pose is unchanged (or ``reuse``); at any other scale the
+        query is read again at that scale (one more forward pass)."""
         ref = self.loc.reference_map(self.store) if self.loc.fine else None
         if ref is None:
             return
+        g, tap = self.store.grid, self.fine_tap
         pose = Pose(best.heading_deg, best.scale)
-        if reuse or pose == self.poses[best._view] or not self._fits(pose):
-            q = fine_maps[best._view]
+        if not self._fits(pose):
+            pose = self.poses[best._view]
+        size = int(round(g.input_px * self.fine_scale))
+        if self.fine_scale == 1 and (reuse or pose == self.poses[best._view]):
+            q = feats[tap][best._view]
         else:
-            q = self._features(self._views([pose]), (FINE_TAP,))[FINE_TAP][0]
+            view = to_network(self.image, self.gsd_m * pose.scale, self.store, pose.heading_deg, size=size)
+            q = self._features(view[None], (tap,))[tap][0]
         q = q / q.norm(dim=0, keepdim=True).clamp_min(1e-6)
-        m = fine_search(self.loc.backbone, ref, q, best.col, best.row, self.store.grid.scale,
-                        2 * self.store.reference.cell_px)
+        m = fine_search(self.loc.backbone, ref, q, best.col, best.row, g.scale * size / g.input_px,
+                        2 * self.store.reference.cell_px, tap)
         if m is not None and not m.border:
             self._place(best, m.col, m.row)
 

@@ -21,12 +21,19 @@ import numpy as np
 import torch
 
 from .descriptors import whitened_pca
+from .errors import QueryError
+from .registry import TAP_STRIDE
 
 REFINE_TAP = "block3_conv3"
 REFINE_STRIDE = 4  # network px per block3 cell
-#: The fine stage correlates these finer maps, read from the reference map around the best candidate.
-FINE_TAP = "block2_conv2"
-FINE_STRIDE = 2
+#: The fine stage reads the reference map around the best candidate at ``fine_scale`` times the
+#: store's network scale and correlates the deepest of these taps whose cells are there at most
+#: :data:`FINE_CELL` network px of the store's scale: block2 at scale 1, block3 from scale 2
+#: (deeper features on cells as fine).
+FINE_TAPS = ("block3_conv3", "block2_conv2")
+FINE_CELL = 2
+#: The range of fine-stage scales allowed.
+FINE_SCALES = (1.0, 4.0)
 REFINE_DIMS = 64
 #: Cells around a peak that belong to it (the rest of the surface holds its rivals).
 PEAK_EXCLUSION = 3
@@ -169,24 +176,33 @@ class ReferenceMap:
                      margin=margin, border=bool(border))
 
 
+def fine_tap(fine_scale: float) -> str:
+    """The fine stage's tap at ``fine_scale`` times the store's network scale (see :data:`FINE_TAPS`)."""
+    lo, hi = FINE_SCALES
+    if not lo <= fine_scale <= hi:
+        raise QueryError(f"the fine stage's scale must lie in [{lo:g}, {hi:g}], got {fine_scale}")
+    return next(t for t in FINE_TAPS if TAP_STRIDE[t] / fine_scale <= FINE_CELL + 1e-9)
+
+
 @torch.no_grad()
 def fine_search(backbone, ref, query: torch.Tensor, col: float, row: float, scale: float,
-                margin_px: float) -> Match | None:
-    """The fine stage: the query's block2 map (C, h, w), L2-normalised per cell, slid over the
-    reference map's own block2 features within ``margin_px`` of the window at upper-left (col,
+                margin_px: float, tap: str) -> Match | None:
+    """The fine stage: the query's ``tap`` map (C, h, w), L2-normalised per cell, slid over the
+    reference map's own ``tap`` features within ``margin_px`` of the window at upper-left (col,
     row) map px; ``ref`` is the :class:`geotiles.maps.DistrictMap`, read at ``scale`` network px
-    per map px. None when the search reaches past the map."""
+    per map px (as the query was). None when the search reaches past the map."""
     from rasterio.windows import Window
 
-    cell = FINE_STRIDE / scale  # map px per fine cell
+    stride = TAP_STRIDE[tap]
+    cell = stride / scale  # map px per fine cell
     m = max(1, int(np.ceil(margin_px / cell)))
     h, w = query.shape[1:]
     r0, c0 = row - m * cell, col - m * cell
-    size = ((h + 2 * m) * FINE_STRIDE, (w + 2 * m) * FINE_STRIDE)
+    size = ((h + 2 * m) * stride, (w + 2 * m) * stride)
     rgb, valid = ref.read(Window(c0, r0, size[1] / scale, size[0] / scale), size)
     if valid.mean() < MIN_VALID:
         return None
-    f = backbone.features(torch.from_numpy(rgb)[None], FINE_TAP)[0]
+    f = backbone.features(torch.from_numpy(rgb)[None], tap)[0]
     f = f / f.norm(dim=0, keepdim=True).clamp_min(1e-6)
     s = correlate(f, query) / (h * w)
     i, j = np.unravel_index(int(s.argmax()), s.shape)

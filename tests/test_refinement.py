@@ -9,14 +9,17 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from rasterio.windows import Window
 from torch.nn import functional as F
 
 from geotiles.geodesy import geodesic_m
+from geotiles.maps import DistrictMap
+from localize.errors import QueryError
 from localize.evaluation import Protocol, query_windows
 from localize.featurestore import FeatureStore, build_store
-from localize.locate import Locator, search_poses
+from localize.locate import Locator, search_poses, to_network
 from localize.queries import CameraReading, fov_from_focal_35mm, image_metadata, read_camera_table, read_query
-from localize.refine import ReferenceMap, correlate
+from localize.refine import ReferenceMap, correlate, fine_search, fine_tap
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +72,7 @@ def test_poses():
     assert [p.heading_deg for p in search_poses(10.0)] == [10.0]
     tol = search_poses(350.0, 15.0)
     assert [round(p.heading_deg, 1) for p in tol] == [335.0, 342.5, 350.0, 357.5, 5.0]
-    assert len(search_poses(None)) == 24 and len(search_poses(0.0, 0.0, 0.1)) == 5
+    assert len(search_poses(None)) == 36 and len(search_poses(0.0, 0.0, 0.1)) == 5
     for bad in ({"heading_deg": float("nan")}, {"heading_deg": 0.0, "heading_tolerance_deg": 200.0},
                 {"heading_deg": 0.0, "scale_tolerance": 0.5}):
         with pytest.raises(Exception) as exc:
@@ -82,7 +85,7 @@ def test_poses():
 def test_any_heading_and_a_wrong_gsd_are_recovered(store300, heliopolis, vgg, rotate, tolerance, scale):
     protocol = Protocol(rotate=rotate, heading_tolerance_deg=tolerance or 15.0, scale_error=scale)
     with FeatureStore(store300) as st, Locator([st], vgg, refine=True) as loc:
-        # the whole circle is 24 poses per query: one query there, two elsewhere
+        # the whole circle is 36 poses per query: one query there, two elsewhere
         for pq in query_windows(heliopolis["query"], 300, 1 if rotate == "unknown" else 2, seed=3, protocol=protocol):
             q = pq.image
             assert q.rgb.shape[0] == int(np.ceil(300 * 2 ** 0.5))  # wide enough to turn
@@ -93,6 +96,31 @@ def test_any_heading_and_a_wrong_gsd_are_recovered(store300, heliopolis, vgg, ro
             assert abs((best.heading_deg - pq.true_heading_deg + 180) % 360 - 180) < 4
             assert best.scale == pytest.approx(q.gsd_m / pq.told_gsd_m, abs=0.03)
             assert 0 < best.confidence < 1
+
+
+def test_the_fine_stage_at_twice_the_scale_reads_block3(store300, heliopolis, vgg):
+    assert (fine_tap(1.0), fine_tap(1.5), fine_tap(2.0), fine_tap(4.0)) == \
+        ("block2_conv2", "block2_conv2", "block3_conv3", "block3_conv3")
+    for bad in (0.5, 4.5, float("nan")):
+        with pytest.raises(QueryError):
+            fine_tap(bad)
+    with FeatureStore(store300) as st, DistrictMap(heliopolis["reference"]) as ref:
+        with pytest.raises(QueryError):
+            Locator([st], vgg, refine=True, fine_scale=0.9)
+        rgb, _ = ref.read(Window(300, 100, 300, 300))  # a window of the map itself, as a query
+        image = np.ascontiguousarray(rgb.transpose(1, 2, 0))
+        for k in (1, 2):
+            tap = fine_tap(k)
+            view = to_network(image, float(st.meta["ground_m_per_px"]), st, 0.0, size=st.grid.input_px * k)
+            q = vgg.features(torch.from_numpy(np.ascontiguousarray(view.transpose(2, 0, 1)))[None], tap)[0]
+            q = q / q.norm(dim=0, keepdim=True).clamp_min(1e-6)
+            # started 3 px off on each axis, it comes back to the window's own place
+            m = fine_search(vgg, ref, q, 303.0, 97.0, st.grid.scale * k, 10.0, tap)
+            assert not m.border and (m.col, m.row) == pytest.approx((300, 100), abs=0.5) and m.peak > 0.9
+        q = next(query_windows(heliopolis["query"], 300, 1, seed=2)).image
+        with Locator([st], vgg, refine=True, fine_scale=2.0) as loc:
+            c = loc.locate(q.rgb, q.gsd_m, 0.0)[0]
+        assert c.refined and geodesic_m(*q.centre_lonlat(), c.lon, c.lat) < 8
 
 
 def test_confidence_separates_right_from_wrong(store300, heliopolis, vgg):
@@ -172,7 +200,8 @@ def test_cli_locate_with_a_camera_table_and_metadata(store300, heliopolis, tmp_p
 
 @pytest.mark.parametrize("args, needle", [
     (["--heading-tolerance", "200"], "200"), (["--scale-tolerance", "0.5"], "0.5"), (["--heading", "north"], "north"),
-    (["--heading", "nan"], "heading"), (["--heading", "inf"], "heading")])
+    (["--heading", "nan"], "heading"), (["--heading", "inf"], "heading"), (["--fine-scale", "0.5"], "0.5"),
+    (["--fine-scale", "8", "--refine"], "8")])
 def test_cli_bad_pose_input(store300, tmp_path, run_dus, args, needle):
     png = tmp_path / "q.png"
     cv2.imwrite(str(png), np.zeros((400, 400, 3), np.uint8))
@@ -183,7 +212,7 @@ def test_cli_bad_pose_input(store300, tmp_path, run_dus, args, needle):
 
 
 @pytest.mark.parametrize("args", [["--scale-error", "0.7"], ["--rotate", "sideways"],
-                                  ["--heading-tolerance", "-1"]])
+                                  ["--heading-tolerance", "-1"], ["--fine-scale", "0"]])
 def test_cli_bad_protocol_input(store300, heliopolis, tmp_path, run_dus, args):
     code, _, err = run_dus(["evaluate-retrieval", "--store", store300, "--query-map", heliopolis["query"],
                             *args, "--out-dir", tmp_path / "ev"])

@@ -30,6 +30,11 @@ top_k_option = click.option("--top-k", type=click.IntRange(1, 100), default=10, 
 stores_option = click.option("--store", "stores", multiple=True, required=True,
                              type=click.Path(dir_okay=False, path_type=Path),
                              help="A district's feature store (repeatable).")
+fine_scale_option = click.option(
+    "--fine-scale", type=FiniteFloat(1, 4), default=None,
+    help="The fine stage's network scale, times the store's (2: block3 maps, better on real imagery, about 3x "
+         "a north-up query's time) [default: 1 for one pose, 2 when a heading or GSD tolerance, or the whole "
+         "circle, is searched].")
 classifier_option = click.option("--model", "model_path", type=click.Path(dir_okay=False, path_type=Path),
                                  default=None,
                                  help="District classifier choosing the store first [default: search every store].")
@@ -96,13 +101,15 @@ heading_tolerance_option = click.option(
 @click.option("--no-metadata", is_flag=True, help="Ignore the images' own EXIF and XMP readings.")
 @top_k_option
 @click.option("--refine", is_flag=True, help="Register the top-k candidates against the map (metre level).")
+@fine_scale_option
 @click.option("--footprint", is_flag=True, help="Add the predicted ground polygon.")
 @backbone_option()
 @weights_option
 @output_option
 @overwrite_option
 def locate_cmd(stores, model_path, images, camera_table, gsd_m, altitude, fov, heading, heading_tolerance_deg,
-               scale_tolerance, no_metadata, top_k, refine, footprint, backbone, weights, output, overwrite):
+               scale_tolerance, no_metadata, top_k, refine, fine_scale, footprint, backbone, weights, output,
+               overwrite):
     """Localize IMAGES (GeoTIFF, PNG, JPEG) and write their positions as RFC 7946 GeoJSON.
 
     What is known of each image comes from its own metadata (EXIF focal length; DJI XMP yaw and
@@ -131,7 +138,7 @@ def locate_cmd(stores, model_path, images, camera_table, gsd_m, altitude, fov, h
     b = load_backbone(backbone, weights)
     clf = DistrictClassifier.load(model_path) if model_path else None
     feats = []
-    with Locator(opened, b, clf, top_k=top_k, refine=refine) as loc:
+    with Locator(opened, b, clf, top_k=top_k, refine=refine, fine_scale=fine_scale) as loc:
         for q in queries:
             tol = heading_tolerance_deg or 0.0
             best = loc.locate(q.rgb, q.gsd_m, q.heading_deg, heading_tolerance_deg=tol,
@@ -158,6 +165,7 @@ def locate_cmd(stores, model_path, images, camera_table, gsd_m, altitude, fov, h
               help="Query windows per district.")
 @top_k_option
 @click.option("--refine/--no-refine", default=True, show_default=True)
+@fine_scale_option
 @classifier_option
 @seed_option
 @click.option("--rotate", type=click.Choice(ROTATE_MODES), default=ROTATE_MODES[0], show_default=True,
@@ -171,7 +179,7 @@ def locate_cmd(stores, model_path, images, camera_table, gsd_m, altitude, fov, h
 @backbone_option()
 @weights_option
 @quiet_option
-def evaluate_retrieval_cmd(stores, query_maps, per_district, top_k, refine, model_path, seed, rotate,
+def evaluate_retrieval_cmd(stores, query_maps, per_district, top_k, refine, fine_scale, model_path, seed, rotate,
                            heading_tolerance_deg, scale_error, out_dir, overwrite, backbone, weights, quiet):
     """Errors in metres of random query-provider windows against the stores (Tables 3 and 4).
 
@@ -190,7 +198,7 @@ def evaluate_retrieval_cmd(stores, query_maps, per_district, top_k, refine, mode
     clf = DistrictClassifier.load(model_path) if model_path else None
     protocol = Protocol(rotate, 15.0 if heading_tolerance_deg is None else heading_tolerance_deg, scale_error)
     r = evaluate_retrieval(list(zip(stores, query_maps)), b, per_district=per_district, top_k=top_k, refine=refine,
-                           seed=seed, classifier=clf, protocol=protocol,
+                           fine_scale=fine_scale, seed=seed, classifier=clf, protocol=protocol,
                            log=None if quiet else (lambda m: click.echo(m, err=True)))
     out_dir.mkdir(parents=True, exist_ok=True)
     write_evaluation(r, out_dir / "retrieval.json")
