@@ -415,8 +415,10 @@ class _DistrictSearch:
     def _fits(self, p: Pose) -> bool:
         return covers(self.image, self.gsd_m * p.scale, self.store, p.heading_deg)
 
-    def _views(self, poses: list[Pose]) -> np.ndarray:
-        return np.stack([to_network(self.image, self.gsd_m * p.scale, self.store, p.heading_deg) for p in poses])
+    def _views(self, poses: list[Pose], size: int | None = None) -> np.ndarray:
+        """The query at each pose as the store's window, ``size`` px square [default: the network's input]."""
+        return np.stack([to_network(self.image, self.gsd_m * p.scale, self.store, p.heading_deg, size=size)
+                         for p in poses])
 
     def _features(self, views: np.ndarray, taps: tuple[str, ...]) -> dict[str, torch.Tensor]:
         parts = [self.loc.backbone.multi_features(_tensor(views[i:i + BATCH]), taps)
@@ -492,8 +494,7 @@ class _DistrictSearch:
         if self.fine_scale == 1 and (reuse or pose == self.poses[best._view]):
             q = feats[tap][best._view]
         else:
-            view = to_network(self.image, self.gsd_m * pose.scale, self.store, pose.heading_deg, size=size)
-            q = self._features(view[None], (tap,))[tap][0]
+            q = self._features(self._views([pose], size), (tap,))[tap][0]
         q = q / q.norm(dim=0, keepdim=True).clamp_min(1e-6)
         m = fine_search(self.loc.backbone, ref, q, best.col, best.row, g.scale * size / g.input_px,
                         2 * self.store.reference.cell_px, tap)
@@ -524,8 +525,7 @@ class _DistrictSearch:
         scored by the query's descriptor (at its pose) against the nearest store window. Every
         candidate's structure correlation is recorded."""
         st, sm = self.store, self.store.structure
-        self._structure = [sm.scores(query_template(to_network(self.image, self.gsd_m * p.scale, st, p.heading_deg,
-                                                               size=CELLS_PER_WINDOW))) for p in self.poses]
+        self._structure = [sm.scores(query_template(v)) for v in self._views(self.poses, CELLS_PER_WINDOW)]
         pool = sorted(((pk.score, v, pk) for v, s in enumerate(self._structure)
                        for pk in sm.peaks(s, self.loc.top_k, self.nms_px)), key=lambda t: -t[0])
         added: list[Candidate] = []
