@@ -18,7 +18,7 @@ from torch.nn import functional as F
 from geotiles.maps import DistrictMap
 from localize.backbones import Backbone
 from localize.featurestore import FeatureStore
-from localize.locate import to_network
+from localize.views import to_network
 
 TAP, STRIDE, FINE, FINE_CENTRE = "block3_conv3", 4, 2, 0.6
 
@@ -59,9 +59,9 @@ def legacy_locate(store: FeatureStore, backbone: Backbone, ref: DistrictMap, ima
     """(lon, lat) of a north-up query by the previous method."""
     g = store.grid
     x = to_network(image, gsd_m, store, 0.0)
-    f = backbone.features(torch.from_numpy(x.transpose(2, 0, 1).copy())[None], store.meta["tap"]).numpy()
+    f = backbone.features(torch.from_numpy(x.transpose(2, 0, 1).copy())[None], store.meta.tap).numpy()
     idx, _ = store.search(store.encode(f), top_k)
-    margin = max(1.5 * float(store.meta["stride_px"]), 0.1 * g.window_px)
+    margin = max(1.5 * store.meta.stride_px, 0.1 * g.window_px)
     coarse = _query_map(backbone, x)
     found = []
     for i in idx[0]:

@@ -72,14 +72,14 @@ def synthetic_section(cat) -> list[str]:
 def naip_section(naip: Path, seeds: int) -> list[str]:
     from localize.backbones import load_backbone
     from localize.evaluation import evaluate_retrieval
-    from localize.featurestore import build_store
+    from localize.featurestore import StoreOptions, build_store
 
     ref, qry = naip / "m_4709963_se_14_1_20100629.tif", naip / "m_4709963_se_14_1_20200831.tif"
     vgg = load_backbone("vgg16")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
-        store = build_store(ref, Path(tmp) / "naip.h5", vgg, window=100, stride=7, district="naip")
+        store = build_store(ref, Path(tmp) / "naip.h5", vgg, StoreOptions(window_px=100, stride_px=7), district="naip")
         build_s = time.perf_counter() - t
         for seed in range(seeds):
             r = evaluate_retrieval([(store.path, qry)], vgg, per_district=40, seed=seed, refine=True)["results"]
@@ -88,7 +88,7 @@ def naip_section(naip: Path, seeds: int) -> list[str]:
     return ["## Real imagery: NAIP 2010 -> 2020", "",
             "One rural quarter quad in North Dakota (USDA NAIP, public domain), 5 m/px, imaged in 2010 (the "
             "reference map) and 2020 (the query): one district, two dates instead of two providers. "
-            f"`build_store(2010 map, window=100, stride=7)` (500 m windows; {build_s:.0f} s), then "
+            f"`build_store(2010 map, StoreOptions(window_px=100, stride_px=7))` (500 m windows; {build_s:.0f} s), then "
             f"`evaluate_retrieval(per_district=40, refine=True)` for seeds 0-{seeds - 1} (what "
             "`dus index` and `dus evaluate-retrieval` run); means over the seeds:", "",
             "| | the paper (Cairo, layer 14) | NAIP, retrieval | NAIP, refined |", "|---|---|---|---|",

@@ -63,13 +63,13 @@ def fetch_missing(work: Path) -> None:
 def refinement(b, tmp: Path, store_path: Path, ref: Path, qry: Path, n: int) -> dict:
     """:func:`side_by_side` on the synthetic district and, when ``../shared`` is there, on the
     real NAIP 2010 / 2020 pair (500 m windows, 40 queries)."""
-    from localize.featurestore import build_store
+    from localize.featurestore import StoreOptions, build_store
 
     out = {"synthetic_heliopolis": side_by_side(b, store_path, ref, qry, n)}
     naip = Path(__file__).resolve().parents[2] / "shared" / "data" / "naip"
     if naip.is_dir():
-        st = build_store(naip / "m_4709963_se_14_1_20100629.tif", tmp / "naip.h5", b, window=100, stride=7,
-                         district="naip")
+        st = build_store(naip / "m_4709963_se_14_1_20100629.tif", tmp / "naip.h5", b,
+                         StoreOptions(window_px=100, stride_px=7), district="naip")
         out["naip_2010_2020"] = side_by_side(b, st.path, naip / "m_4709963_se_14_1_20100629.tif",
                                              naip / "m_4709963_se_14_1_20200831.tif", 40)
     return out
@@ -131,8 +131,9 @@ def main() -> None:
     from localize.backbones import load_backbone
     from localize.evaluation import evaluate_retrieval
     from localize.features import Grid, dense_features, patch_features
-    from localize.featurestore import FeatureStore, build_store
-    from localize.locate import Locator, to_network
+    from localize.featurestore import FeatureStore, StoreOptions, build_store
+    from localize.locate import Locator
+    from localize.views import to_network
 
     b = load_backbone("vgg16")
     tmp = Path(tempfile.mkdtemp(prefix="dus-bench-"))
@@ -195,7 +196,7 @@ def main() -> None:
     (tmp / "small").mkdir()
     small = district_maps(tmp / "small", a.small, ["heliopolis"])["heliopolis"]
     t = time.perf_counter()
-    patch_store = build_store(small["reference"], tmp / "patch-small.h5", b, district="heliopolis", mode="patch")
+    patch_store = build_store(small["reference"], tmp / "patch-small.h5", b, StoreOptions(mode="patch"), district="heliopolis")
     t_patch_small = time.perf_counter() - t
     t = time.perf_counter()
     dense_small = build_store(small["reference"], tmp / "dense-small.h5", b, district="heliopolis")
@@ -203,7 +204,7 @@ def main() -> None:
     out["store_build"]["whole_per_patch_store"] = {"map_px": a.small, "windows": dense_small.patches, "dense_s": round(t_dense_small, 1),
                                         "patch_s": round(t_patch_small, 1),
                                         "dense_speedup": round(t_patch_small / t_dense_small, 1)}
-    flat = build_store(ref, tmp / "flat.h5", b, district="heliopolis", descriptor="flat")
+    flat = build_store(ref, tmp / "flat.h5", b, StoreOptions(descriptor="flat"), district="heliopolis")
     ev = {}
     for name, path, q in (("compact_dense", dense.path, qry), ("flat_dense", flat.path, qry),
                           ("compact_dense_small_map", dense_small.path, small["query"]),
@@ -222,7 +223,7 @@ def main() -> None:
     with FeatureStore(dense.path) as st, Locator([st], b) as loc, DistrictMap(qry) as m:
         rgb, _ = m.read(Window(100, 100, 500, 500))
         img = rgb.transpose(1, 2, 0).copy()
-        gsd = float(st.meta["ground_m_per_px"])
+        gsd = st.gsd_m
         loc.locate(img, gsd, 0.0)
         ts, tb = [], []
         for _ in range(10):

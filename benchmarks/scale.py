@@ -75,7 +75,7 @@ def block_costs(root: Path, district: str) -> dict:
     from geotiles.ingest import fetch_band, fetch_bands, plan_fetch
     from geotiles.patches import PatchOptions, patch_bands, planned, write_patch_band
     from localize.backbones import load_backbone
-    from localize.featurestore import store_blocks, write_store_block
+    from localize.featurestore import StoreOptions, store_blocks, write_store_block
 
     d = DistrictCatalog.open(root).district(district)
     ref = d.artefacts["reference-map"].path
@@ -103,12 +103,12 @@ def block_costs(root: Path, district: str) -> dict:
                       "window_px": p["window"], "resize_px": p["resize"]}
     vgg = load_backbone("vgg16", "auto")
     q = on_ground(ref, INDEX_PARAMS, ("window", "stride"))
-    sb = store_blocks(ref, tap="block4_pool", window=q["window"])
-    write_store_block(ref, scratch / "warm.npz", vgg, sb[0], window=q["window"])
+    sb = store_blocks(ref, StoreOptions(window_px=q["window"]))
+    write_store_block(ref, scratch / "warm.npz", vgg, sb[0], StoreOptions(window_px=q["window"]))
     t = time.perf_counter()
     cells = 0
     for i, b in enumerate(sb):
-        write_store_block(ref, scratch / f"s{i}.npz", vgg, b, window=q["window"])
+        write_store_block(ref, scratch / f"s{i}.npz", vgg, b, StoreOptions(window_px=q["window"]))
         cells += (b[1] - b[0]) * (b[3] - b[2])
     s = time.perf_counter() - t
     import rasterio

@@ -23,24 +23,11 @@ from pathlib import Path
 from typing import Any
 
 from geotiles import interrupts
-from localize.registry import DEFAULT_BACKBONE
+from localize.registry import DEFAULT_BACKBONE, DEFAULT_TAP
 
 from .errors import CorruptCatalog, UnknownStage
 from .store import District, DistrictCatalog, projection_of
-
-
-@dataclass
-class Task:
-    """One artefact to make: ``run(path)`` writes it and returns its projection (or None)."""
-
-    slug: str | None  # None: an artefact of the whole catalog
-    key: str
-    path: Path
-    params: dict[str, Any]
-    roles: list[str]
-    run: Callable[[Path], dict[str, Any] | None]
-    #: on a cluster: the task cut into blocks (:class:`catalog.cluster.Blocks`), planned when called
-    blocks: Callable[[], Any] | None = None
+from .tasks import Blocks, BuildContext, Task, mirrored
 
 
 @dataclass
@@ -89,28 +76,23 @@ def on_ground(map_path: Path, params: dict[str, Any], keys: tuple[str, ...]) -> 
     return out
 
 
-def mirrored(spec: str, mirror: str | None):
-    """The provider of ``spec``, or its ``mirror`` (a URL template) recorded and cached as ``spec``."""
-    from dataclasses import replace
-
-    from geotiles.providers import resolve_provider
-
-    return replace(resolve_provider(mirror), cache_name=spec) if mirror else resolve_provider(spec)
-
-
-def fetch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True, verify: bool = False,
-                mirrors: dict[str, str] | None = None) -> list[Task]:
+def fetch_tasks(ctx: BuildContext, districts: list[District]) -> list[Task]:
     """The fetch stage: one district map per role, cut to the district's polygon.
 
-    ``mirrors`` maps a provider spec to a URL template serving the same tiles (the demo's
+    ``ctx.mirrors`` maps a provider spec to a URL template serving the same tiles (the demo's
     loopback servers, whose port changes from run to run): the tiles come from the mirror, and
     the artefact and the tile cache are recorded under the spec, so a rerun resumes."""
+    return [t for d in districts for t in _fetch_tasks(ctx, d)]
+
+
+def _fetch_tasks(ctx: BuildContext, d: District) -> list[Task]:
     from shapely.geometry import shape
 
     from geotiles.downloader import DownloadOptions
     from geotiles.files import cache_dir
     from geotiles.ingest import fetch
 
+    cat, quiet, verify, mirrors = ctx.catalog, ctx.quiet, ctx.verify, ctx.mirrors
     tasks = []
     for role, provider in sorted(d.providers.items()):
         if provider.startswith(LOCAL_PROVIDER):
@@ -124,19 +106,17 @@ def fetch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True, verify: b
         params = {"stage": "fetch", "provider": provider, "zoom": d.zoom, "geometry": d.geometry, "crop": True}
 
         def run(out: Path, provider=provider) -> dict[str, Any]:
-            fetch(mirrored(provider, (mirrors or {}).get(provider)), out, area=shape(d.geometry), zoom=d.zoom, crop=True, overwrite=True, quiet=quiet,
-                  options=DownloadOptions(cache_dir=cache_dir("tiles")))
+            fetch(mirrored(provider, mirrors.get(provider)), out, area=shape(d.geometry), zoom=d.zoom, crop=True,
+                  overwrite=True, quiet=quiet, options=DownloadOptions(cache_dir=cache_dir("tiles")))
             return projection_of(out)
 
         def blocks(out: Path = path, provider=provider):
             from geotiles.ingest import fetch_band, fetch_bands, merge_bands, plan_fetch
 
-            from .cluster import Blocks
-
             def plan():  # planned again where it runs: a plan holds the provider's tile source
                 from .cluster import worker_provider
 
-                return plan_fetch(worker_provider(provider, (mirrors or {}).get(provider)), out,
+                return plan_fetch(worker_provider(provider, mirrors.get(provider)), out,
                                   area=shape(d.geometry), zoom=d.zoom, crop=True, overwrite=True)
 
             bands = fetch_bands(plan(), FETCH_TILE_ROWS)
@@ -160,8 +140,12 @@ PATCH_PARAMS = {
 }
 
 
-def patch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True) -> list[Task]:
+def patch_tasks(ctx: BuildContext, districts: list[District]) -> list[Task]:
     """The patch stage: each district map cut into labelled 500 px windows (HDF5)."""
+    return [t for d in districts for t in _patch_tasks(ctx.catalog, d)]
+
+
+def _patch_tasks(cat: DistrictCatalog, d: District) -> list[Task]:
     from geotiles.patches import write_patches
 
     tasks = []
@@ -174,12 +158,9 @@ def patch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True) -> list[T
 
         def run(out: Path, src=art.path, p=p) -> None:
             write_patches([src], out, names=[d.slug], overwrite=True, **p)
-            return None
 
         def blocks(src=art.path, p=p):
             from geotiles.patches import PatchOptions, patch_bands, planned, write_patch_band
-
-            from .cluster import Blocks
 
             options = PatchOptions(**p)
             with planned([src], [d.slug], options) as plan:
@@ -187,7 +168,6 @@ def patch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True) -> list[T
 
             def merge(parts: list[Path], _: list, out: Path) -> None:
                 write_patches([src], out, names=[d.slug], overwrite=True, parts=parts, **p)
-                return None
 
             return Blocks(len(bands), lambda i, part: write_patch_band([src], part, bands[i], options, [d.slug]),
                           merge, ".h5")
@@ -202,9 +182,9 @@ def patch_tasks(cat: DistrictCatalog, d: District, quiet: bool = True) -> list[T
 CLASSIFIER_PARAMS = {"backbone": DEFAULT_BACKBONE, "weights": "auto", "window": 500, "views": 1, "seed": 0}
 
 
-def classifier_tasks(cat: DistrictCatalog, districts: list[District], quiet: bool = True,
-                     backbone: str | None = None) -> list[Task]:
+def classifier_tasks(ctx: BuildContext, districts: list[District]) -> list[Task]:
     """One district classifier for the catalog, trained on the reference patches, tested on the query ones."""
+    cat, backbone = ctx.catalog, ctx.backbone
     ref = [d.artefacts.get("reference-patches") for d in districts]
     qry = [d.artefacts.get("query-patches") for d in districts]
     if len(districts) < 2 or None in ref:
@@ -215,7 +195,8 @@ def classifier_tasks(cat: DistrictCatalog, districts: list[District], quiet: boo
 
     def run(out: Path) -> None:
         from localize.backbones import load_backbone
-        from localize.classifier import evaluate_classifier, plot_confusion, train_classifier
+        from localize.classifier import evaluate_classifier, train_classifier
+        from localize.classifierreport import plot_confusion
 
         b = load_backbone(p["backbone"], p["weights"])
         clf, _ = train_classifier(b, [a.path for a in ref], views=p["views"], seed=p["seed"])
@@ -227,7 +208,6 @@ def classifier_tasks(cat: DistrictCatalog, districts: list[District], quiet: boo
             plot_confusion(m, out.with_name(f"{out.stem}-confusion.png"),
                            f"{p['backbone']}, {p['window']} px, cross-provider: {m['accuracy']:.1%}")
         clf.save(out)
-        return None
 
     name = f"classifier-{p['backbone']}-{p['window']}.pt"
     return [Task(None, "classifier", cat.root / name, params, ["model", "classifier"], run)]
@@ -246,39 +226,44 @@ def stage_backbone(p: dict[str, Any], on_worker: bool = False):
 
 
 #: The index stage: a dense, compact feature store of each district's reference map.
-INDEX_PARAMS = {"backbone": DEFAULT_BACKBONE, "weights": "auto", "tap": "block4_pool", "window": 500, "stride": 50,
+INDEX_PARAMS = {"backbone": DEFAULT_BACKBONE, "weights": "auto", "tap": DEFAULT_TAP, "window": 500, "stride": 50,
                 "mode": "dense", "descriptor": "compact"}
 
 
-def index_tasks(cat: DistrictCatalog, d: District, quiet: bool = True) -> list[Task]:
-    """The index stage: the reference map's feature store (``store-LAYER.h5``)."""
+def index_tasks(ctx: BuildContext, districts: list[District]) -> list[Task]:
+    """The index stage: each reference map's feature store (``store-LAYER.h5``)."""
+    return [t for d in districts for t in _index_tasks(ctx.catalog, d)]
+
+
+def _index_tasks(cat: DistrictCatalog, d: District) -> list[Task]:
     art = d.artefacts.get("reference-map")
     if art is None:
         return []
     p = on_ground(art.path, INDEX_PARAMS, ("window", "stride"))
     params = {"stage": "index", "map_sha256": art.sha256, **p}
 
+    def options():
+        from localize.featurestore import StoreOptions
+
+        return StoreOptions(tap=p["tap"], window_px=p["window"], stride_px=p["stride"], mode=p["mode"],
+                            descriptor=p["descriptor"])
+
     def run(out: Path, features: dict | None = None) -> None:
         from localize.featurestore import build_store
 
-        build_store(art.path, out, stage_backbone(p, features is not None), tap=p["tap"], window=p["window"],
-                    stride=p["stride"], mode=p["mode"], descriptor=p["descriptor"], district=d.slug, overwrite=True,
-                    features=features)
-        return None
+        build_store(art.path, out, stage_backbone(p, features is not None), options(), district=d.slug,
+                    overwrite=True, features=features)
 
     def blocks():
         from localize.featurestore import read_store_blocks, store_blocks, write_store_block
 
-        from .cluster import Blocks
-
-        where = {"tap": p["tap"], "window": p["window"]}
-        cut = store_blocks(art.path, **where)
+        cut = store_blocks(art.path, options())
 
         def merge(parts: list[Path], _: list, out: Path) -> None:
-            return run(out, read_store_blocks(art.path, parts, **where))
+            return run(out, read_store_blocks(art.path, parts, options()))
 
         return Blocks(len(cut), lambda i, part: write_store_block(art.path, part, stage_backbone(p, True), cut[i],
-                                                                  **where), merge, ".npz")
+                                                                  options()), merge, ".npz")
 
     return [Task(d.slug, f"store-{p['tap']}", cat.root / d.slug / f"store-{p['tap']}.h5", params,
                  ["data", "index"], run, blocks if p["mode"] == "dense" else None)]
@@ -288,9 +273,9 @@ def index_tasks(cat: DistrictCatalog, d: District, quiet: bool = True) -> list[T
 RETRIEVAL_PARAMS = {"per_district": 6, "top_k": 10, "refine": True, "seed": 0}
 
 
-def retrieval_tasks(cat: DistrictCatalog, districts: list[District], quiet: bool = True,
-                    backbone: str | None = None) -> list[Task]:
+def retrieval_tasks(ctx: BuildContext, districts: list[District]) -> list[Task]:
     """Errors in metres of every district's query windows (``retrieval.json``; GeoJSON positions beside it)."""
+    cat = ctx.catalog
     key = f"store-{INDEX_PARAMS['tap']}"
     stores = [d.artefacts.get(key) for d in districts]
     qmaps = [d.artefacts.get("query-map") for d in districts]
@@ -300,24 +285,24 @@ def retrieval_tasks(cat: DistrictCatalog, districts: list[District], quiet: bool
 
     def run(out: Path) -> None:
         from localize.backbones import load_backbone
-        from localize.evaluation import evaluate_retrieval, write_evaluation
+        from localize.evaluation import evaluate_retrieval
+        from localize.evaluationreport import write_evaluation
 
         write_evaluation(evaluate_retrieval([(s.path, q.path) for s, q in zip(stores, qmaps)],
                                             load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"]),
                                             **RETRIEVAL_PARAMS), out)
-        return None
 
     return [Task(None, "retrieval", cat.root / "retrieval.json", params, ["metadata", "evaluation"], run)]
 
 
 #: The city-index stage: one FAISS index over every district's reference windows.
-CITY_INDEX_PARAMS = {"backbone": DEFAULT_BACKBONE, "weights": "auto", "tap": "block4_pool", "window": 500,
+CITY_INDEX_PARAMS = {"backbone": DEFAULT_BACKBONE, "weights": "auto", "tap": DEFAULT_TAP, "window": 500,
                      "stride": 50, "kind": "auto", "seed": 0}
 
 
-def city_index_tasks(cat: DistrictCatalog, districts: list[District], quiet: bool = True,
-                     backbone: str | None = None) -> list[Task]:
+def city_index_tasks(ctx: BuildContext, districts: list[District]) -> list[Task]:
     """One city index (``city-index-LAYER.h5``) of every district's reference map, coded with one codec."""
+    cat = ctx.catalog
     arts = [d.artefacts.get("reference-map") for d in districts]
     if not districts or None in arts:
         return []
@@ -336,26 +321,22 @@ def city_index_tasks(cat: DistrictCatalog, districts: list[District], quiet: boo
 
         build_city_index(city_maps(), out, stage_backbone(p, features is not None), tap=p["tap"], kind=p["kind"],
                          seed=p["seed"], features=features, overwrite=True)
-        return None
 
     def blocks():
-        from localize.featurestore import read_store_blocks, store_blocks, write_store_block
+        from localize.featurestore import StoreOptions, read_store_blocks, store_blocks, write_store_block
 
-        from .cluster import Blocks
-
-        work = [(k, b) for k, (a, q) in enumerate(zip(arts, sized))
-                for b in store_blocks(a.path, tap=p["tap"], window=q["window"])]
+        options = [StoreOptions(tap=p["tap"], window_px=q["window"]) for q in sized]
+        work = [(k, b) for k, a in enumerate(arts) for b in store_blocks(a.path, options[k])]
 
         def block(i: int, part: Path) -> int:
             k, b = work[i]
-            write_store_block(arts[k].path, part, stage_backbone(p, True), b, tap=p["tap"],
-                              window=sized[k]["window"], only_tap=True)
+            write_store_block(arts[k].path, part, stage_backbone(p, True), b, options[k], only_tap=True)
             return k
 
         def merge(parts: list[Path], owners: list[int], out: Path) -> None:
             features = {d.slug: read_store_blocks(a.path, [f for f, o in zip(parts, owners) if o == k],
-                                                  tap=p["tap"], window=q["window"])[p["tap"]]
-                        for k, (d, a, q) in enumerate(zip(districts, arts, sized))}
+                                                  options[k])[p["tap"]]
+                        for k, (d, a) in enumerate(zip(districts, arts))}
             return run(out, features)
 
         return Blocks(len(work), block, merge, ".npz")
@@ -363,11 +344,13 @@ def city_index_tasks(cat: DistrictCatalog, districts: list[District], quiet: boo
     return [Task(None, "city-index", cat.root / f"city-index-{p['tap']}.h5", params, ["data", "index"], run, blocks)]
 
 
-#: Stages in order; later capabilities add theirs here. A per-district stage maps one district
-#: to its tasks; a catalog stage (in CATALOG_STAGES) maps every district to tasks of the whole catalog.
-STAGES: dict[str, Callable[..., list[Task]]] = {"fetch": fetch_tasks, "patches": patch_tasks,
-                                                "classifier": classifier_tasks, "index": index_tasks,
-                                                "retrieval": retrieval_tasks, "city-index": city_index_tasks}
+#: A stage maker: the tasks of a build context's districts (one or more per district, or of the
+#: whole catalog for a catalog stage).
+StageMaker = Callable[[BuildContext, list[District]], list[Task]]
+#: Stages in order; later capabilities add theirs here. A catalog stage (in CATALOG_STAGES) makes
+#: tasks of the whole catalog from every district (only the districts asked for, when optional).
+STAGES: dict[str, StageMaker] = {"fetch": fetch_tasks, "patches": patch_tasks, "classifier": classifier_tasks,
+                                  "index": index_tasks, "retrieval": retrieval_tasks, "city-index": city_index_tasks}
 CATALOG_STAGES = {"classifier", "retrieval", "city-index"}
 #: Stages built only when asked for (``--stage``): not part of a default build.
 OPTIONAL_STAGES = {"city-index"}
@@ -390,39 +373,40 @@ def build(root: str | Path, *, stages: list[str] | None = None, jobs: int = 1, q
     ``jobs`` is then unused. Without either, Dask is never imported. ``client``: a
     ``distributed.Client`` already connected, used as is (and left open).
     """
+    unknown = [s for s in stages or [] if s not in STAGES]
+    if unknown:
+        raise UnknownStage(f"unknown stage {unknown[0]!r}: use {', '.join(STAGES)}")
+    ctx = BuildContext(DistrictCatalog.open(root), verify=verify, backbone=backbone, mirrors=dict(mirrors or {}),
+                       quiet=quiet)
     if client is not None:
-        return _build(root, stages, jobs, log, districts, backbone, verify, mirrors, quiet, client)
+        return _build(ctx, stages, districts, jobs, log, client)
     if scheduler is not None or workers is not None:
         from .cluster import cluster_client
 
         with cluster_client(scheduler, workers) as client:
-            return _build(root, stages, jobs, log, districts, backbone, verify, mirrors, quiet, client)
-    return _build(root, stages, jobs, log, districts, backbone, verify, mirrors, quiet, None)
+            return _build(ctx, stages, districts, jobs, log, client)
+    return _build(ctx, stages, districts, jobs, log, None)
 
 
-def _build(root, stages, jobs, log, districts, backbone, verify, mirrors, quiet, client) -> BuildReport:
+def _build(ctx: BuildContext, stages: list[str] | None, districts: list[str] | None, jobs: int,
+           log: Callable[[str], None] | None, client: Any) -> BuildReport:
+    """Make and run every stage's tasks (see :func:`build`)."""
     t0 = time.perf_counter()
-    unknown = [s for s in stages or [] if s not in STAGES]
-    if unknown:
-        raise UnknownStage(f"unknown stage {unknown[0]!r}: use {', '.join(STAGES)}")
-    cat = DistrictCatalog.open(root)
+    cat = ctx.catalog
     names = stages or [s for s in STAGES if s not in OPTIONAL_STAGES]
     report = BuildReport()
     lock = threading.Lock()
     for stage in names:
-        tasks = []
         if stage in CATALOG_STAGES:
             picked = [cat.district(s) for s in districts] if districts and stage in OPTIONAL_STAGES else cat.districts()
-            tasks.extend(STAGES[stage](cat, picked, quiet=quiet, backbone=backbone))
         else:
-            for slug in districts or cat.slugs():
-                d = cat.district(slug)
-                cat.district_dir(slug)
-                tasks.extend(fetch_tasks(cat, d, quiet=quiet, verify=verify, mirrors=mirrors) if stage == "fetch"
-                             else STAGES[stage](cat, d, quiet=quiet))
+            picked = [cat.district(slug) for slug in districts or cat.slugs()]
+            for d in picked:
+                cat.district_dir(d.slug)
+        tasks = STAGES[stage](ctx, picked)
         todo = []
         for t in tasks:
-            if cat.up_to_date(t.slug, t.key, t.params, verify=verify):
+            if cat.up_to_date(t.slug, t.key, t.params, verify=ctx.verify):
                 report.skipped.append(f"{t.slug or cat.root.name}/{t.key}")
             else:
                 todo.append(t)

@@ -3,7 +3,7 @@
 Imported only when a build names a scheduler or a number of workers; the default build
 runs in one process and never imports Dask.
 
-A task that can be split (:class:`Blocks`) runs as one Dask task per block of its map (tile
+A task that can be split (:class:`catalog.tasks.Blocks`) runs as one Dask task per block of its map (tile
 rows of a fetch, consecutive windows of the patch cutter, feature blocks with their halo of
 a store), each writing its own *part file* into a scratch folder beside the artefact
 (``.NAME.PID.xxxx.part/``, PID the client's), then one merge task, the only writer of the
@@ -21,30 +21,15 @@ import shutil
 import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from geotiles.files import temp_path
 
 from .errors import ClusterError
+from .tasks import Blocks, Task, mirrored
 
 if TYPE_CHECKING:  # pragma: no cover
     from distributed import Client
-
-    from .build import Task
-
-
-@dataclass(frozen=True)
-class Blocks:
-    """A task cut into ``count`` blocks: ``run(i, part)`` writes block ``i`` to the file ``part``
-    (named ``NNNNN{suffix}``) and returns a small picklable result; ``merge(parts, results, out)``
-    writes the artefact ``out`` from every part, in block order, and returns its projection (or None)."""
-
-    count: int
-    run: Callable[[int, Path], Any]
-    merge: Callable[[list[Path], list[Any], Path], dict[str, Any] | None]
-    suffix: str
 
 
 @contextmanager
@@ -86,8 +71,6 @@ def worker_backbone(name: str, weights: str):
 @functools.lru_cache(maxsize=16)
 def worker_provider(spec: str, mirror: str | None = None):
     """One provider per worker process (a synthetic one renders its scene once, not once per block)."""
-    from .build import mirrored
-
     return mirrored(spec, mirror)
 
 

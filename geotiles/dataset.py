@@ -72,6 +72,11 @@ class PatchDataset:
         return len(self._index)
 
     @property
+    def rows(self) -> np.ndarray:
+        """Every sample's row in its patch file (N,) int64."""
+        return np.array([r for _, r, _ in self._index], np.int64)
+
+    @property
     def labels(self) -> np.ndarray:
         """Class index of every sample."""
         return np.array([self.classes.index(n) for _, _, n in self._index], np.int64)

@@ -55,7 +55,7 @@ def geodesic_m(lon1, lat1, lon2, lat2) -> np.ndarray:
     return np.asarray(GEOD.inv(lon1, lat1, lon2, lat2)[2], np.float64)
 
 
-def ground_m_per_px(crs: Any, transform, col: float, row: float) -> float:
+def pixel_gsd_m(crs: Any, transform, col: float, row: float) -> float:
     """True ground metres per pixel at pixel (col, row) of a raster: the mean of the geodesic
     lengths of one pixel step along the columns and along the rows."""
     x0, y0 = transform @ (col, row)

@@ -43,7 +43,7 @@ from rasterio.enums import MaskFlags, Resampling
 from rasterio.windows import Window
 
 from .errors import RasterError, first_line
-from .geodesy import from_lonlat, ground_m_per_px, polygon, to_lonlat
+from .geodesy import from_lonlat, pixel_gsd_m, polygon, to_lonlat
 
 #: How a GeoTIFF marks its invalid pixels.
 MASK_KINDS = ("none", "nodata", "alpha", "internal")
@@ -95,7 +95,7 @@ class Georef:
 
     def gsd_m(self, col: float, row: float) -> float:
         """True ground metres per pixel at pixel (col, row) (geodesic, WGS84)."""
-        return ground_m_per_px(self.crs, self.transform, col, row)
+        return pixel_gsd_m(self.crs, self.transform, col, row)
 
     def footprint(self, col: float, row: float, size_px: float, heading_deg: float = 0.0,
                   points_per_side: int = 4) -> dict:

@@ -13,7 +13,8 @@ HDF5 layout (N patches of H x W pixels)::
 
     attrs: crs (WKT), transforms (n_sources, 6: GDAL geotransforms), source_files, source_sha256,
            district_names, window_px, stride_px (per source), jitter_px, seed, resize_px,
-           ground_m_per_px (per source), max_masked, split_fraction, split_gap_px, tool_version
+           gsd_m (ground metres per pixel, per source; ground_m_per_px in files before it), max_masked,
+           split_fraction, split_gap_px, tool_version
 
 Patches keep the map's geometry even when ``resize`` stores them smaller:
 row/col/x/y always describe the original window (resizing is an area average).
@@ -353,7 +354,7 @@ def _write_hdf5(plan: PatchPlan, path: Path, images: Iterator[np.ndarray] | None
         a["jitter_px"] = o.jitter
         a["seed"] = o.seed
         a["resize_px"] = size
-        a["ground_m_per_px"] = np.array([mw.map.gsd_m for mw in plan.maps])
+        a["gsd_m"] = np.array([mw.map.gsd_m for mw in plan.maps])
         a["max_masked"] = o.max_masked
         a["split_fraction"] = o.split if o.split is not None else -1.0
         a["split_gap_px"] = o.split_gap if o.split is not None else -1

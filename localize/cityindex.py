@@ -42,6 +42,8 @@ from .descriptors import CompactCodec
 from .errors import StoreError
 from .features import Grid, dense_feature_maps, image_features, window_cells
 from .featurestore import CODEC_SAMPLE, DenseWindowFeatures, StoreOptions, check_file_backbone, read_hdf5
+from .registry import DEFAULT_TAP
+from .views import to_network
 
 FORMAT = "dus-city-index"
 VERSION = 1
@@ -110,7 +112,7 @@ def recall_vs_exact(index, x: np.ndarray, queries: np.ndarray, k: int = 10) -> t
     return at1, atk
 
 
-def build_city_index(maps: Sequence[CityMap], output: str | Path, backbone: Backbone, *, tap: str = "block4_pool",
+def build_city_index(maps: Sequence[CityMap], output: str | Path, backbone: Backbone, *, tap: str = DEFAULT_TAP,
                      kind: str = "auto", nlist: int | None = None, nprobe: int = 16, max_masked: float = 0.05,
                      features: dict[str, np.ndarray] | None = None, overwrite: bool = False,
                      seed: int = 0) -> CityIndexSummary:
@@ -220,10 +222,11 @@ class CityIndex:
         self.backbone = json.loads(self.meta["backbone"])
         self._faiss = faiss.deserialize_index(raw)
         self._faiss.nprobe = int(self.meta["nprobe"])
-        # what :func:`localize.locate.to_network` asks of a store: the window's network grid and ground size
+        # what :func:`localize.views.to_network` asks of a store: the window's network grid and ground size
         window_px = int(np.asarray(self.meta["window_px"]).ravel()[0])
         self.grid = Grid(window_px, int(self.meta["input_px"]), int(self.meta["cell"]))
-        self.meta["ground_m_per_px"] = float(self.meta["window_m"]) / window_px
+        #: ground metres per pixel of the windows (their mean ground size over their px)
+        self.gsd_m = float(self.meta["window_m"]) / window_px
 
     def __enter__(self) -> CityIndex:
         return self
@@ -252,10 +255,8 @@ class CityIndex:
     def encode(self, image: np.ndarray, gsd_m: float, backbone: Backbone, heading_deg: float | None = 0.0) -> np.ndarray:
         """The city code (1, D) float32 of a query image (H, W, 3) uint8 of ``gsd_m`` ground metres
         per pixel, its top pointing to ``heading_deg`` (clockwise from north): one forward pass."""
-        from .locate import to_network
-
         self.check_backbone(backbone)
-        view = to_network(image, gsd_m, self, heading_deg)  # type: ignore[arg-type]
+        view = to_network(image, gsd_m, self, heading_deg)
         return self.codec.encode(image_features(backbone, view[None], str(self.meta["tap"]))).astype(np.float32)
 
     def matches(self, code: np.ndarray, k: int = 10, exact: bool = False) -> list[CityMatch]:

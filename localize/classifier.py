@@ -95,7 +95,7 @@ def backbone_features(backbone: Backbone, patches: str | Path | Sequence[str | P
     labels = full.labels
     if split is not None:
         sel = PatchDataset(patches, split=split)
-        idx = np.array([r for _, r, _ in sel._index], np.int64)
+        idx = sel.rows
         return feats[idx], labels[idx], full.classes
     return feats, labels, full.classes
 
@@ -217,6 +217,8 @@ def with_tuned(backbone: Backbone, tuned: dict[str, torch.Tensor]) -> Backbone:
 
 #: Where VGG16's last conv block starts (features index) for fine-tuning: block5_conv1 after block4_pool.
 VGG16_LAST_BLOCK = 24
+#: The map fine-tuning caches: the input of that block.
+VGG16_TUNE_INPUT = "block4_pool"
 
 
 def train_classifier(backbone: Backbone, train: str | Path | Sequence[str | Path], val=None, *, tap: str | None = None,
@@ -241,7 +243,8 @@ def train_classifier(backbone: Backbone, train: str | Path | Sequence[str | Path
             with h5py.File(f, "r") as h5:
                 has_split |= bool((h5["split"][:] == 1).any())
                 windows.add(int(h5.attrs["window_px"]))
-                ground += [float(g) for g in np.atleast_1d(h5.attrs.get("ground_m_per_px", []))]
+                old = h5.attrs.get("ground_m_per_px", [])  # patch files before gsd_m
+                ground += [float(g) for g in np.atleast_1d(h5.attrs.get("gsd_m", old))]
         except (OSError, KeyError, ValueError) as exc:
             raise PatchFileError(f"{f} is not a patch file (make one with dus patches): {first_line(exc)}") from None
     if len(windows) > 1:
@@ -294,7 +297,7 @@ def _fine_tune(backbone: Backbone, clf: DistrictClassifier, data: TrainingData, 
     seed, val = data.seed, data.val
 
     def maps(path, sp, v=0):
-        return backbone_features(backbone, path, "block4_pool", split=sp, view=v, seed=seed, pooled=False,
+        return backbone_features(backbone, path, VGG16_TUNE_INPUT, split=sp, view=v, seed=seed, pooled=False,
                                  progress=progress and (lambda d, t: progress(f"block4 maps (view {v})", d, t)))
 
     xs, ys = zip(*[maps(data.train, data.split, v)[:2] for v in range(data.views + 1)])
@@ -394,28 +397,3 @@ def metrics(y_true: np.ndarray, y_pred: np.ndarray, classes: list[str]) -> dict:
                   "recall": float(tp / cm[i].sum()) if cm[i].sum() else 0.0, "support": int(cm[i].sum())}
     return {"accuracy": float(np.trace(cm) / max(cm.sum(), 1)), "per_district": per, "confusion_matrix": cm.tolist(),
             "classes": classes}
-
-
-def plot_confusion(m: dict, path: str | Path, title: str = "") -> None:
-    """A confusion-matrix PNG like the paper's Fig. 5 (rows: true district, columns: predicted)."""
-    from geotiles.imaging import pyplot
-
-    plt = pyplot()
-
-    cm = np.array(m["confusion_matrix"], float)
-    norm = cm / np.maximum(cm.sum(1, keepdims=True), 1)
-    fig, ax = plt.subplots(figsize=(6.5, 5.5))
-    ax.imshow(norm, cmap="Blues", vmin=0, vmax=1)
-    names = m["classes"]
-    ax.set_xticks(range(len(names)), names, rotation=45, ha="right")
-    ax.set_yticks(range(len(names)), names)
-    for i in range(len(names)):
-        for j in range(len(names)):
-            ax.text(j, i, f"{norm[i, j]:.2f}", ha="center", va="center", color="white" if norm[i, j] > 0.5 else "black", fontsize=8)
-    ax.set_xlabel("predicted district")
-    ax.set_ylabel("true district")
-    ax.set_title(title or f"accuracy {m['accuracy']:.1%}")
-    fig.tight_layout()
-    with atomic_output(path) as tmp:
-        fig.savefig(tmp, dpi=110)
-    plt.close(fig)

@@ -38,3 +38,7 @@ class QueryError(LocalizeError, ValueError):
 
 class FlightError(LocalizeError, ValueError):
     """A flight that cannot be flown or tracked as given (bad path, camera, or flight folder)."""
+
+
+class MissingRole(UnknownBackbone):
+    """A backbone without a role a stage needs (the refinement's maps); the message names the role."""

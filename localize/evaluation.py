@@ -20,8 +20,7 @@ import numpy as np
 from affine import Affine
 from rasterio.windows import Window
 
-from geotiles.files import atomic_output, atomic_write_text, dumps_json
-from geotiles.geodesy import feature_collection, geodesic_m, write_geojson
+from geotiles.geodesy import feature_collection, geodesic_m
 from geotiles.maps import DistrictMap, Georef
 from geotiles.samplers import RandomSampler
 
@@ -79,23 +78,23 @@ class PosedQuery:
     scale_tolerance: float
 
 
-def query_windows(path: str | Path, window: int, count: int, seed: int = 0, *, protocol: Protocol = Protocol(),
+def query_windows(path: str | Path, window_px: int, count: int, seed: int = 0, *, protocol: Protocol = Protocol(),
                   max_masked: float = 0.0) -> Iterator[PosedQuery]:
-    """``count`` seeded random query windows of a query map (fully valid by default), posed as
-    ``protocol`` says, each with its true georeferencing."""
+    """``count`` seeded random query windows of ``window_px`` map px of a query map (fully valid by
+    default), posed as ``protocol`` says, each with its true georeferencing."""
     protocol.check()
-    side = int(math.ceil(window * math.sqrt(2))) if protocol.wide else window
-    source = 2 * window if protocol.rotate != "none" else side  # room to turn ``side`` px to any heading
+    side = int(math.ceil(window_px * math.sqrt(2))) if protocol.wide else window_px
+    source = 2 * window_px if protocol.rotate != "none" else side  # room to turn ``side`` px to any heading
     rng = np.random.default_rng([seed, 1])
     with DistrictMap(path) as m:
         got = RandomSampler(window=source, count=count, seed=seed, max_masked=max_masked).sample(m.valid_mask())
         for r, c, img, _ in m.windows(got.positions, source):
-            heading = float(rng.uniform(0, 360)) if protocol.rotate != "none" else 0.0
+            heading_deg = float(rng.uniform(0, 360)) if protocol.rotate != "none" else 0.0
             noise = float(rng.uniform(-1, 1))
             factor = 1.0 + protocol.scale_error * float(rng.uniform(-1, 1))
             # the camera's top points to ``heading``: the ground turns the other way in the image
-            turn = cv2.getRotationMatrix2D(((source - 1) / 2, (source - 1) / 2), heading, 1.0)
-            if heading:
+            turn = cv2.getRotationMatrix2D(((source - 1) / 2, (source - 1) / 2), heading_deg, 1.0)
+            if heading_deg:
                 img = cv2.warpAffine(img, turn, (source, source), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
             o = (source - side) / 2
             img = np.ascontiguousarray(img[int(o):int(o) + side, int(o):int(o) + side])
@@ -104,9 +103,9 @@ def query_windows(path: str | Path, window: int, count: int, seed: int = 0, *, p
             to_source = Affine.translation(0.5, 0.5) @ ~a @ Affine.translation(-0.5, -0.5) @ Affine.translation(o, o)
             georef = Georef(m.crs, m.window_transform(Window(c, r, source, source)) @ to_source)
             q = QueryImage(img, m.gsd_m, f"{m.path.name}@{c},{r}", georef)
-            told = {"none": 0.0, "known": heading, "unknown": None,
-                    "tolerance": heading + protocol.heading_tolerance_deg * noise}[protocol.rotate]
-            yield PosedQuery(q, heading, told if told is None else told % 360,
+            told = {"none": 0.0, "known": heading_deg, "unknown": None,
+                    "tolerance": heading_deg + protocol.heading_tolerance_deg * noise}[protocol.rotate]
+            yield PosedQuery(q, heading_deg, told if told is None else told % 360,
                              protocol.heading_tolerance_deg if protocol.rotate == "tolerance" else 0.0,
                              m.gsd_m * factor, protocol.scale_error)
 
@@ -248,73 +247,8 @@ def evaluate_retrieval(pairs: Sequence[tuple[str | Path, str | Path]], backbone:
     res["all"] = everything.row(None, refine)
     res["queries"] = everything.queries
     res["seconds_per_query"] = float(np.mean(everything.seconds)) if everything.seconds else None
-    res["store"] = {k: stores[0].meta[k] for k in ("tap", "window_px", "stride_px", "descriptor", "mode")}
+    res["store"] = {k: getattr(stores[0].meta, k) for k in ("tap", "window_px", "stride_px", "descriptor", "mode")}
     return {"results": res, "positions": feature_collection(everything.features)}
-
-
-def markdown_table(res: dict, title: str) -> str:
-    """A table like the paper's Tables 3 and 4: per district, errors in metres; and, refined,
-    precision and recall by confidence."""
-    refined = res.get("refine")
-    head = "| district | mean (m) | median (m) | p90 (m) | recall 10 / 25 / 100 m |"
-    if refined:
-        head += " refined mean | refined median | refined p90 | refined recall 10 / 25 / 100 m |"
-    lines = [f"### {title}", "", head, "|" + "---|" * (head.count("|") - 1)]
-
-    def cells(s: dict) -> str:
-        if not s.get("count"):
-            return " - | - | - | - |"
-        return (f" {s['mean_m']:.1f} | {s['median_m']:.1f} | {s['p90_m']:.1f} | "
-                f"{s['recall_10m']:.0%} / {s['recall_25m']:.0%} / {s['recall_100m']:.0%} |")
-
-    for name, row in list(res["districts"].items()) + [("**all**", res["all"])]:
-        lines.append(f"| {name} |" + cells(row["retrieval"]) + (cells(row["refined"]) if refined else ""))
-    if refined and res["all"].get("by_confidence"):
-        lines += ["", f"Answers kept by confidence (right: within {RIGHT_M:.0f} m):", "",
-                  "| confidence at least | kept | precision | recall |", "|---|---|---|---|"]
-        for b in res["all"]["by_confidence"]:
-            p = "-" if b["precision"] is None else f"{b['precision']:.0%}"
-            lines.append(f"| {b['threshold']:.1f} | {b['kept']:.0%} | {p} | {b['recall']:.0%} |")
-    return "\n".join(lines) + "\n"
-
-
-def plot_errors(res: dict, path: str | Path) -> None:
-    """A histogram PNG of the per-query errors (metres, log scale), retrieval and refined."""
-    from geotiles.imaging import pyplot
-
-    plt = pyplot()
-
-    q = res["queries"]
-    fig, ax = plt.subplots(figsize=(6.5, 4))
-    bins = np.logspace(-1, 4, 41)
-    ax.hist(np.clip([x["retrieval_error_m"] for x in q], 0.1, 1e4), bins=bins, alpha=0.6, label="retrieval")
-    if res.get("refine"):
-        ax.hist(np.clip([x["error_m"] for x in q], 0.1, 1e4), bins=bins, alpha=0.6, label="refined")
-    for m in (10, 25, 100):
-        ax.axvline(m, color="grey", lw=0.8, ls=":")
-    ax.set_xscale("log")
-    ax.set_xlabel("error (m, geodesic)")
-    ax.set_ylabel("queries")
-    p = res.get("protocol", {})
-    ax.set_title(f"{len(q)} queries, rotate {p.get('rotate', 'none')}, scale error {p.get('scale_error', 0):.0%}")
-    ax.legend()
-    fig.tight_layout()
-    with atomic_output(path) as tmp:
-        fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-
-
-def write_evaluation(r: dict, path: str | Path) -> Path:
-    """Write :func:`evaluate_retrieval`'s output: ``path`` (JSON figures and per-query records),
-    the same name with ``.md`` (the table) and ``.png`` (the error histogram), and
-    ``positions.geojson`` beside it, each atomically."""
-    path = Path(path)
-    res = r["results"]
-    write_geojson(r["positions"], path.with_name("positions.geojson"), overwrite=True)
-    atomic_write_text(path.with_suffix(".md"), markdown_table(res, f"{res['store']['tap']}, {res['store']['window_px']} px"))
-    plot_errors(res, path.with_suffix(".png"))
-    atomic_write_text(path, dumps_json(res, indent=2) + "\n")
-    return path
 
 
 def compare_city_routes(pairs: Sequence[tuple[str | Path, str | Path]], city_index: str | Path, backbone: Backbone,

@@ -7,16 +7,14 @@ HDF5 layout (one store per district map)::
     /x, /y         (N,)  float64  window centre, map CRS
     /lon, /lat     (N,)  float64  window centre, degrees (WGS84)
     /codec/...     the compact descriptor's learnt projections
-    /refine/cells  (D, R, C) float16  the map's encoded block3 cells, for refinement (VGG16 stores)
+    /refine/cells  (D, R, C) float16  the map's encoded refinement cells (the backbone's ``refine`` role)
     /refine/valid  (R, C) uint8   each cell's share of valid map pixels (255: all)
     /refine/mean, /refine/proj        their whitened PCA (see :mod:`localize.refine`)
     /structure/re, /structure/im  (R, C) float16  the map's orientation field (see :mod:`localize.structure`)
     /structure/valid  (R, C) uint8  each field cell's share of valid map pixels (255: all)
     /faiss         (B,)  uint8    a serialised FAISS index (optional)
-    attrs: format, version, district, backbone (JSON: name, weights, preprocessing), tap,
-           window_px, input_px, cell, stride_cells, stride_px, mode, descriptor, crs (WKT),
-           transform (GDAL order), width, height, ground_m_per_px, map, seconds, refine_tap,
-           refine_cell_px (map px per refinement cell), structure_cell_px (map px per field cell)
+    attrs: the fields of :class:`localize.storemeta.StoreMeta` (format, version, district,
+           backbone as JSON, tap, window_px, ..., gsd_m, map, refine_tap, refine_cell_px, ...)
 
 Window ``k`` covers map pixels from ``cells[k] * cell_map_px`` for ``window_px``;
 ``stride_px`` is the requested stride rounded to whole feature cells.
@@ -28,11 +26,10 @@ Window ``k`` covers map pixels from ``cells[k] * cell_map_px`` for ``window_px``
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Protocol
 
@@ -58,12 +55,11 @@ from .features import (
     place,
     window_cells,
 )
-from .refine import REFINE_STRIDE, REFINE_TAP, ReferenceMap, RefineCodec
-from .registry import DESCRIPTORS, FAISS_KINDS, STORE_MODES, TAP_STRIDE
+from .refine import ReferenceMap, RefineCodec
+from .registry import DEFAULT_TAP, DESCRIPTORS, FAISS_KINDS, REFINE_ROLE, STORE_MODES, TAP_STRIDE
+from .storemeta import FORMAT, StoreMeta
 from .structure import StructureMap, describe_map
 
-FORMAT = "dus-feature-store"
-VERSION = 3  # 2: the refinement cells; 3: the orientation field
 #: Cells sampled to learn the refinement codec.
 REFINE_SAMPLE = 50_000
 #: Windows whose codes train the compact descriptor's projections.
@@ -90,11 +86,14 @@ class StoreSummary:
 
 @dataclass(frozen=True)
 class StoreOptions:
-    """How a store describes a map (see :func:`build_store`)."""
+    """How a store describes a map (see :func:`build_store`): windows of ``window_px`` map px every
+    ``stride_px`` (rounded to whole feature cells), each resized to ``input_px`` for the network,
+    described at ``tap``; ``dims``, ``cell_dims`` and ``grid``: the compact descriptor's sizes
+    (:mod:`localize.descriptors`); windows with more than ``max_masked`` invalid are left out."""
 
-    tap: str = "block4_pool"
-    window: int = 500
-    stride: int = 50
+    tap: str = DEFAULT_TAP
+    window_px: int = 500
+    stride_px: int = 50
     mode: str = "dense"
     descriptor: str = "compact"
     input_px: int = 224
@@ -111,18 +110,26 @@ class StoreOptions:
             raise InvalidParameter(f"unknown descriptor {self.descriptor!r}: use {' or '.join(DESCRIPTORS)}")
         if self.faiss_index is not None and self.faiss_index not in FAISS_KINDS:
             raise InvalidParameter(f"unknown FAISS index {self.faiss_index!r}: use {', '.join(FAISS_KINDS)}")
-        if self.window < MIN_WINDOW_PX or self.stride < 1:
+        if self.window_px < MIN_WINDOW_PX or self.stride_px < 1:
             raise InvalidParameter(f"window must be >= {MIN_WINDOW_PX} px and stride >= 1 px, "
-                                   f"got {self.window} and {self.stride}")
+                                   f"got {self.window_px} and {self.stride_px}")
 
-    def grid_for(self, backbone: Backbone) -> Grid:
-        if self.tap not in backbone.taps or self.tap not in TAP_STRIDE:
-            usable = sorted(t for t in backbone.taps if t in TAP_STRIDE)
-            raise UnknownBackbone(f"unknown layer {self.tap!r} for {backbone.name}: use one of {', '.join(usable)}")
-        g = Grid(self.window, self.input_px, TAP_STRIDE[self.tap])
+    @property
+    def window_grid(self) -> Grid:
+        """How windows relate to feature cells of ``tap`` (any backbone with it)."""
+        if self.tap not in TAP_STRIDE:
+            raise UnknownBackbone(f"unknown layer {self.tap!r}: use one of {', '.join(TAP_STRIDE)}")
+        g = Grid(self.window_px, self.input_px, TAP_STRIDE[self.tap])
         if self.input_px % g.cell:
             raise StoreError(f"input size {self.input_px} is not a multiple of the layer's stride {g.cell}")
         return g
+
+    def grid_for(self, backbone: Backbone) -> Grid:
+        """:attr:`window_grid`, once ``backbone`` is known to have ``tap``."""
+        if self.tap not in backbone.taps:
+            usable = sorted(t for t in backbone.taps if TAP_STRIDE[t] >= 4)
+            raise UnknownBackbone(f"unknown layer {self.tap!r} for {backbone.name}: use one of {', '.join(usable)}")
+        return self.window_grid
 
 
 class WindowFeatures(Protocol):
@@ -151,8 +158,8 @@ class DenseWindowFeatures:
                                       progress=(lambda d, t: progress("dense pass (blocks)", d, t)) if progress
                                       else None)
         self.fmap = maps[tap]
-        #: the map's block3 cells, from the same pass (refinement), or None for backbones without them
-        self.refine_fmap = maps.get(REFINE_TAP)
+        #: the map's refinement cells, from the same pass, or None for backbones without the role
+        self.refine_fmap = maps.get(refine_tap(backbone) or "")
         self._boxed: np.ndarray | None = None
 
     def maps(self, idx: np.ndarray) -> np.ndarray:
@@ -179,8 +186,8 @@ class PatchWindowFeatures:
     def __init__(self, backbone: Backbone, m: DistrictMap, grid: Grid, tap: str, cells: np.ndarray,
                  pool: int) -> None:
         self.backbone, self.m, self.grid, self.tap, self.cells, self.pool = backbone, m, grid, tap, cells, pool
-        self.refine_fmap = (dense_feature_maps(backbone, m, grid, (REFINE_TAP,))[REFINE_TAP]
-                            if REFINE_TAP in backbone.taps else None)
+        rt = refine_tap(backbone)
+        self.refine_fmap = dense_feature_maps(backbone, m, grid, (rt,))[rt] if rt else None
 
     def maps(self, idx: np.ndarray) -> np.ndarray:
         return patch_features(self.backbone, self.m, self.grid, self.tap, self.cells[idx])
@@ -189,47 +196,46 @@ class PatchWindowFeatures:
         return pool_grid(self.maps(idx), self.pool)
 
 
-def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, *, tap: str = "block4_pool",
-                window: int = 500, stride: int = 50, mode: str = "dense", descriptor: str = "compact",
-                input_px: int = 224, dims: int = 256, cell_dims: int = 32, grid: int = 7, max_masked: float = 0.05,
-                faiss_index: str | None = None, district: str | None = None, overwrite: bool = False,
-                progress: Progress | None = None, features: dict[str, np.ndarray] | None = None) -> StoreSummary:
-    """Describe every ``window`` px window of a district map at ``stride`` px and write a store.
+def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, options: StoreOptions | None = None,
+                *, district: str | None = None, overwrite: bool = False, progress: Progress | None = None,
+                features: dict[str, np.ndarray] | None = None) -> StoreSummary:
+    """Describe every window of a district map (see :class:`StoreOptions`) and write a store.
 
     ``district`` names it (default :attr:`geotiles.maps.DistrictMap.district_name`). ``features``
     (dense mode): the map's feature maps already computed, block by block on a cluster's workers
     (:func:`store_blocks`, :func:`write_store_block`, :func:`read_store_blocks`).
     """
     t0 = time.perf_counter()
-    o = StoreOptions(tap, window, stride, mode, descriptor, input_px, dims, cell_dims, grid, max_masked, faiss_index)
+    o = options or StoreOptions()
     o.check()
     out = check_output_path(output, overwrite)
     g = o.grid_for(backbone)
-    stride_cells = max(1, round(stride / g.cell_map_px))
+    stride_cells = max(1, round(o.stride_px / g.cell_map_px))
+    window = o.window_px
     with DistrictMap(map_path) as m:
-        cells = window_cells(m, g, stride_cells, max_masked)
+        cells = window_cells(m, g, stride_cells, o.max_masked)
         if not len(cells):
-            raise StoreError(f"{map_path} holds no {window} px window with at most {max_masked:.0%} masked")
+            raise StoreError(f"{map_path} holds no {window} px window with at most {o.max_masked:.0%} masked")
         source: WindowFeatures
-        if mode == "dense":
-            source = DenseWindowFeatures(backbone, m, g, tap, cells, grid, progress, features)
+        if o.mode == "dense":
+            source = DenseWindowFeatures(backbone, m, g, o.tap, cells, o.grid, progress, features)
         else:
-            source = PatchWindowFeatures(backbone, m, g, tap, cells, grid)
-        codec, fitted = _fit_codec(source, len(cells), o) if descriptor == "compact" else (None, {})
+            source = PatchWindowFeatures(backbone, m, g, o.tap, cells, o.grid)
+        codec, fitted = _fit_codec(source, len(cells), o) if o.descriptor == "compact" else (None, {})
         ul = cells.astype(np.float64) * g.cell_map_px  # upper-left map px (row, col)
         cx, cy = m.window_centre(ul[:, 1], ul[:, 0], window)
         lon, lat = m.lonlat(ul[:, 1] + window / 2, ul[:, 0] + window / 2)
-        meta = {"format": FORMAT, "version": VERSION, "district": district or m.district_name,
-                "backbone": json.dumps(backbone.describe(), sort_keys=True), "tap": tap, "window_px": window,
-                "input_px": input_px, "cell": g.cell, "stride_cells": stride_cells,
-                "stride_px": stride_cells * g.cell_map_px, "mode": mode, "descriptor": descriptor,
-                "crs": m.crs.to_wkt(), "transform": list(m.transform.to_gdal()), "width": m.width,
-                "height": m.height, "ground_m_per_px": m.gsd_m, "map": str(m.path.resolve())}
-        refine = _encode_refinement(source.refine_fmap, g, m) if source.refine_fmap is not None else None
-        if refine is not None:
-            meta.update(refine_tap=REFINE_TAP, refine_cell_px=refine[2])
+        refine = _encode_refinement(source.refine_fmap, g, m, refine_tap(backbone)) \
+            if source.refine_fmap is not None else None
         structure = describe_map(m, window)
-        meta["structure_cell_px"] = structure.cell_px
+        meta = StoreMeta(district=district or m.district_name, backbone=backbone.describe(), tap=o.tap,
+                         window_px=window, input_px=o.input_px, cell=g.cell, stride_cells=stride_cells,
+                         stride_px=stride_cells * g.cell_map_px, mode=o.mode, descriptor=o.descriptor,
+                         crs=m.crs.to_wkt(), transform=tuple(m.transform.to_gdal()), width=m.width, height=m.height,
+                         gsd_m=m.gsd_m, map=str(m.path.resolve()),
+                         refine_tap=refine_tap(backbone) if refine is not None else None,
+                         refine_cell_px=refine[2] if refine is not None else None,
+                         structure_cell_px=structure.cell_px, faiss=o.faiss_index)
         content = StoreContent(source, cells, codec, fitted, o, meta, np.stack([cx, cy, lon, lat]), refine,
                                structure)
         with atomic_output(out) as tmp:
@@ -238,41 +244,43 @@ def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, *,
                         stride_cells * g.cell_map_px)
 
 
+def refine_tap(backbone: Backbone) -> str | None:
+    """The tap whose map a store keeps for refinement (the backbone's ``refine`` role), or None."""
+    return backbone.role(REFINE_ROLE)[0] if backbone.has_role(REFINE_ROLE) else None
+
+
 def store_taps(backbone: Backbone, tap: str) -> tuple[str, ...]:
     """The taps a dense store pass computes: ``tap``, and the refinement's when the backbone has it."""
-    return (tap, REFINE_TAP) if REFINE_TAP in backbone.taps and tap != REFINE_TAP else (tap,)
+    rt = refine_tap(backbone)
+    return (tap, rt) if rt and tap != rt else (tap,)
 
 
 # -- the dense pass in blocks, for a cluster: each block on a worker, one writer builds the store --
 
-def store_blocks(map_path: str | Path, *, tap: str = "block4_pool", window: int = 500,
-                 input_px: int = 224) -> list[Block]:
+def store_blocks(map_path: str | Path, options: StoreOptions | None = None) -> list[Block]:
     """The blocks (row0, row1, col0, col1, in feature cells) of the dense pass a store of
     ``map_path`` makes, in :func:`build_store`'s order."""
-    if tap not in TAP_STRIDE:
-        raise UnknownBackbone(f"unknown layer {tap!r}: use one of {', '.join(TAP_STRIDE)}")
     with DistrictMap(map_path) as m:
-        return dense_blocks(m, Grid(window, input_px, TAP_STRIDE[tap]))
+        return dense_blocks(m, (options or StoreOptions()).window_grid)
 
 
-def write_store_block(map_path: str | Path, part: str | Path, backbone: Backbone, block: Block, *,
-                      tap: str = "block4_pool", window: int = 500, input_px: int = 224,
-                      only_tap: bool = False) -> None:
-    """One block's features (every tap the store needs, or ``tap`` alone) to ``part`` (``.npz``,
-    written atomically)."""
-    o = StoreOptions(tap=tap, window=window, input_px=input_px)
-    taps = (tap,) if only_tap else store_taps(backbone, tap)
+def write_store_block(map_path: str | Path, part: str | Path, backbone: Backbone, block: Block,
+                      options: StoreOptions | None = None, only_tap: bool = False) -> None:
+    """One block's features (every tap the store needs, or the store's tap alone) to ``part``
+    (``.npz``, written atomically)."""
+    o = options or StoreOptions()
+    taps = (o.tap,) if only_tap else store_taps(backbone, o.tap)
     with DistrictMap(map_path) as m:
         feats = block_feature_maps(backbone, m, o.grid_for(backbone), taps, block)
     with atomic_output(part, ".npz") as tmp:
         np.savez(tmp, block=np.array(block), **feats)
 
 
-def read_store_blocks(map_path: str | Path, parts: list[Path], *, tap: str = "block4_pool", window: int = 500,
-                      input_px: int = 224) -> dict[str, np.ndarray]:
+def read_store_blocks(map_path: str | Path, parts: list[Path],
+                      options: StoreOptions | None = None) -> dict[str, np.ndarray]:
     """The whole feature maps from the block files of :func:`write_store_block` (every block once)."""
     with DistrictMap(map_path) as m:
-        g = Grid(window, input_px, TAP_STRIDE[tap])
+        g = (options or StoreOptions()).window_grid
         cells, want = g.cells_of(m), set(dense_blocks(m, g))
     maps: dict[str, np.ndarray] = {}
     got = set()
@@ -296,19 +304,19 @@ class StoreContent:
     codec: CompactCodec | None
     fitted: dict[int, np.ndarray]
     options: StoreOptions
-    meta: dict
+    meta: StoreMeta
     centres: np.ndarray
     refine: tuple[RefineCodec, np.ndarray, float, np.ndarray] | None = None
     structure: StructureMap | None = None
 
 
-def _encode_refinement(fmap: np.ndarray, g: Grid, m: DistrictMap,
+def _encode_refinement(fmap: np.ndarray, g: Grid, m: DistrictMap, tap: str,
                        band: int = 64) -> tuple[RefineCodec, np.ndarray, float, np.ndarray]:
-    """The refinement codec learnt on a seeded sample of the map's block3 cells, the map encoded
+    """The refinement codec learnt on a seeded sample of the map's ``tap`` cells, the map encoded
     with it (float16, band by band), map px per cell, and each cell's share of valid pixels (uint8,
     255 for all)."""
     c, rows, cols = fmap.shape
-    cell_px = g.cell_map_px * REFINE_STRIDE / g.cell
+    cell_px = g.cell_map_px * TAP_STRIDE[tap] / g.cell
     valid = np.round(m.valid_share(cell_px, rows, cols) * 255).astype(np.uint8)
     rng = np.random.default_rng(0)
     pick = rng.choice(rows * cols, min(rows * cols, REFINE_SAMPLE), replace=False)
@@ -372,9 +380,7 @@ def _write_store(path: Path, c: StoreContent, t0: float, progress: Progress | No
             grp["valid"] = np.round(c.structure.valid * 255).astype(np.uint8)
         if c.options.faiss_index:
             h5["faiss"] = faiss_index_bytes(dset[:].astype(np.float32), c.options.faiss_index, codec is not None)
-            meta["faiss"] = c.options.faiss_index
-        meta["seconds"] = time.perf_counter() - t0
-        h5.attrs.update(meta)
+        h5.attrs.update(replace(meta, seconds=time.perf_counter() - t0).to_attrs())
     return dims, np.dtype(dt).itemsize
 
 
@@ -434,8 +440,9 @@ class FeatureStore:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        with read_hdf5(self.path, FORMAT, "feature store", f"dus index MAP.tif -o {self.path.name}") as (h5, meta):
-            self.meta = meta
+        with read_hdf5(self.path, FORMAT, "feature store", f"dus index MAP.tif -o {self.path.name}") as (h5, attrs):
+            #: the store's attributes, parsed and checked
+            self.meta = meta = StoreMeta.from_attrs(attrs, self.path.name)
             self.descriptors = h5["descriptors"][:].astype(np.float32)
             self.cells = h5["cells"][:]
             self.x, self.y = h5["x"][:], h5["y"][:]
@@ -445,19 +452,19 @@ class FeatureStore:
             self.refine_codec = (RefineCodec.from_arrays({k: h5["refine"][k][()] for k in ("mean", "proj")})
                                  if "refine" in h5 else None)
             #: the map's encoded block3 cells (refinement), None in stores without them
-            self.reference = (ReferenceMap(h5["refine"]["cells"][:], float(self.meta["refine_cell_px"]),
+            self.reference = (ReferenceMap(h5["refine"]["cells"][:], _needed(meta.refine_cell_px, "refine_cell_px"),
                                            h5["refine"]["valid"][:].astype(np.float32) / 255)
                               if "refine" in h5 else None)
             #: the map's orientation field (structure search), None in stores before version 3
             self.structure = (StructureMap((h5["structure"]["re"][:] + 1j * h5["structure"]["im"][:]).astype(np.complex64),
                                            h5["structure"]["valid"][:].astype(np.float32) / 255,
-                                           float(self.meta["structure_cell_px"]))
+                                           _needed(meta.structure_cell_px, "structure_cell_px"))
                               if "structure" in h5 else None)
         if len({len(self.descriptors), len(self.cells), len(self.x)}) != 1:
             raise StoreError(f"{self.path} is inconsistent: datasets of different lengths")
-        self.backbone = json.loads(self.meta["backbone"])
-        self.transform = Affine.from_gdal(*self.meta["transform"])
-        self.georef = Georef(self.meta["crs"], self.transform)  # of the store's district map
+        self.backbone = meta.backbone
+        self.transform = Affine.from_gdal(*meta.transform)
+        self.georef = Georef(meta.crs, self.transform)  # of the store's district map
         self._faiss = None
         self._sq: np.ndarray | None = None  # squared norms, for flat L2 search
         if raw is not None:
@@ -484,11 +491,16 @@ class FeatureStore:
 
     @property
     def district(self) -> str:
-        return str(self.meta["district"])
+        return self.meta.district
+
+    @property
+    def gsd_m(self) -> float:
+        """Ground metres per pixel of the store's district map."""
+        return self.meta.gsd_m
 
     @property
     def grid(self) -> Grid:
-        return Grid(int(self.meta["window_px"]), int(self.meta["input_px"]), int(self.meta["cell"]))
+        return Grid(self.meta.window_px, self.meta.input_px, self.meta.cell)
 
     @property
     def bytes_per_patch(self) -> int:
@@ -537,3 +549,10 @@ class FeatureStore:
         order = np.argsort(-np.take_along_axis(s, i, 1), axis=1)
         i = np.take_along_axis(i, order, 1)
         return i, np.take_along_axis(s, i, 1)
+
+
+def _needed(value: float | None, name: str) -> float:
+    """An attribute a dataset in the store needs (refinement cells, the field)."""
+    if value is None:
+        raise StoreError(f"the store lacks attribute {name!r} for one of its datasets (damaged)")
+    return value

@@ -96,11 +96,11 @@ def image_metadata(path: str | Path) -> CameraReading:
         except ValueError:
             return None
 
-    heading = number("GimbalYawDegree")
-    heading = heading if heading is not None else number("FlightYawDegree")
+    heading_deg = number("GimbalYawDegree")
+    heading_deg = heading_deg if heading_deg is not None else number("FlightYawDegree")
     altitude = number("RelativeAltitude")
     fov = _exif_fov(path)
-    return CameraReading(heading_deg=None if heading is None else heading % 360.0,
+    return CameraReading(heading_deg=None if heading_deg is None else heading_deg % 360.0,
                          altitude_m=altitude if altitude is not None and altitude > 0 else None, fov_deg=fov)
 
 

@@ -1,13 +1,14 @@
-"""Metre-level refinement: the query's block3 features correlated over the reference's, around a candidate.
+"""Metre-level refinement: the query's stride-4 features correlated over the reference's, around a candidate.
 
-At index time the store keeps the district map's VGG16 block3_conv3 features at its own
-network scale (one cell every 4 network px: 1.8 map px for 500 px windows), each cell
+At index time the store keeps the district map's features at the backbone's ``refine`` role
+(:mod:`localize.registry`; VGG16: block3_conv3, "block3" below) at its own network scale
+(one cell every 4 network px: 1.8 map px for 500 px windows), each cell
 projected by a whitened PCA learnt on the map (:class:`RefineCodec`, 64 values) and stored
 as float16 (:class:`ReferenceMap`). At query time the north-up query's block3 map, encoded
 the same way, is slid over the reference cells within a search margin around a retrieval
 candidate (mean cosine per offset, one convolution). The highest peak, refined to a
-sub-cell offset by a parabola through it and its neighbours on each axis, gives the
-position. A peak on the edge of the search means the place lies beyond it: that
+sub-cell offset by a parabola through it and its neighbours on each axis
+(:func:`find_peak`, the one peak finder of the search), gives the position. A peak on the edge of the search means the place lies beyond it: that
 candidate is "not found here". The candidate's *margin* (its peak minus the best peak
 more than :data:`PEAK_EXCLUSION` cells away) measures how distinctive the match is:
 look-alike fields give flat surfaces with several near-equal peaks.
@@ -15,6 +16,7 @@ look-alike fields give flat surfaces with several near-equal peaks.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,15 +24,12 @@ import torch
 
 from .descriptors import whitened_pca
 from .errors import QueryError
-from .registry import TAP_STRIDE
+from .registry import BACKBONE_SPECS, DEFAULT_BACKBONE, FINE_ROLE, TAP_STRIDE
 
-REFINE_TAP = "block3_conv3"
-REFINE_STRIDE = 4  # network px per block3 cell
 #: The fine stage reads the reference map around the best candidate at ``fine_scale`` times the
-#: store's network scale and correlates the deepest of these taps whose cells are there at most
-#: :data:`FINE_CELL` network px of the store's scale: block2 at scale 1, block3 from scale 2
-#: (deeper features on cells as fine).
-FINE_TAPS = ("block3_conv3", "block2_conv2")
+#: store's network scale and correlates the deepest of the backbone's ``fine`` taps whose cells
+#: are there at most :data:`FINE_CELL` network px of the store's scale (VGG16: block2_conv2 at
+#: scale 1, block3_conv3 from scale 2: deeper features on cells as fine).
 FINE_CELL = 2
 #: The range of fine-stage scales allowed.
 FINE_SCALES = (1.0, 4.0)
@@ -119,10 +118,44 @@ def window_sums(a: np.ndarray, h: int, w: int) -> np.ndarray:
     return sat[h:, w:] - sat[:-h, w:] - sat[h:, :-w] + sat[:-h, :-w]
 
 
-def _parabola(a: float, b: float, c: float) -> float:
-    """Offset in [-0.5, 0.5] of the peak of a parabola through (-1, a), (0, b), (1, c)."""
+def parabola_offset(a: float, b: float, c: float) -> float:
+    """Where the peak of samples (-1, a), (0, b), (1, c) lies, in [-1, 1]: the vertex of the parabola
+    through them, never past the outer samples. With ``b`` the largest the vertex lies within
+    [-0.5, 0.5] by construction; a parabola that does not open downwards says only which side is
+    higher (+-1 towards it, 0 for a tie); a sample that is not finite (a masked neighbour), 0."""
+    if not (math.isfinite(a) and math.isfinite(b) and math.isfinite(c)):
+        return 0.0
     den = a - 2 * b + c
-    return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5)) if den < 0 else 0.0
+    if den < 0:
+        return float(np.clip(0.5 * (a - c) / den, -1.0, 1.0))
+    return float(np.sign(c - a))
+
+
+@dataclass(frozen=True)
+class Peak:
+    """The highest cell (i, j) of a score surface, its sub-cell position (``row``, ``col``, in
+    surface cells), its value, and whether it lies on an *open* edge of the surface (one the
+    search could have gone past: the answer may lie beyond it)."""
+
+    i: int
+    j: int
+    row: float
+    col: float
+    value: float
+    border: bool
+
+
+def find_peak(s: np.ndarray, open_edges: tuple[bool, bool, bool, bool] = (True, True, True, True)) -> Peak:
+    """The peak of a score surface (rows, cols) with at least one finite value: its argmax, refined
+    on each axis by :func:`parabola_offset` through its neighbours, and the edge test against the
+    ``open_edges`` (top, bottom, left, right)."""
+    i, j = (int(v) for v in np.unravel_index(int(np.argmax(s)), s.shape))
+    rows, cols = s.shape
+    top, bottom, left, right = open_edges
+    border = (i == 0 and top) or (i == rows - 1 and bottom) or (j == 0 and left) or (j == cols - 1 and right)
+    di = parabola_offset(s[i - 1, j], s[i, j], s[i + 1, j]) if 0 < i < rows - 1 else 0.0
+    dj = parabola_offset(s[i, j - 1], s[i, j], s[i, j + 1]) if 0 < j < cols - 1 else 0.0
+    return Peak(i, j, i + di, j + dj, float(s[i, j]), bool(border))
 
 
 #: An offset whose window has a smaller share of valid map pixels cannot be the answer.
@@ -161,27 +194,29 @@ class ReferenceMap:
         s = np.where(share >= MIN_VALID, s, -np.inf)
         if not np.isfinite(s).any():
             return None
-        i, j = np.unravel_index(int(s.argmax()), s.shape)
-        # the search's own edge (not the map's): the best offset may lie beyond it
-        border = (a0 + i == r0 and a0 > 0) or (a0 + i == r0 + 2 * m and a1 < self.shape[0]) \
-            or (b0 + j == c0 and b0 > 0) or (b0 + j == c0 + 2 * m and b1 < self.shape[1])
-        di = _parabola(s[i - 1, j], s[i, j], s[i + 1, j]) if 0 < i < s.shape[0] - 1 else 0.0
-        dj = _parabola(s[i, j - 1], s[i, j], s[i, j + 1]) if 0 < j < s.shape[1] - 1 else 0.0
+        # the search's own edges (not the map's): the best offset may lie beyond them
+        p = find_peak(s, (a0 > 0, a1 < self.shape[0], b0 > 0, b1 < self.shape[1]))
         rivals = s.copy()
         k = PEAK_EXCLUSION
-        rivals[max(0, i - k):i + k + 1, max(0, j - k):j + k + 1] = -np.inf
-        margin = float(s[i, j] - rivals.max()) if np.isfinite(rivals.max()) else 0.0
-        s = np.where(np.isfinite(s), s, s[i, j] - 1.0)  # masked neighbours bend no parabola upwards
-        return Match(col=(b0 + j + dj) * self.cell_px, row=(a0 + i + di) * self.cell_px, peak=float(s[i, j]),
-                     margin=margin, border=bool(border))
+        rivals[max(0, p.i - k):p.i + k + 1, max(0, p.j - k):p.j + k + 1] = -np.inf
+        margin = float(p.value - rivals.max()) if np.isfinite(rivals.max()) else 0.0
+        return Match(col=(b0 + p.col) * self.cell_px, row=(a0 + p.row) * self.cell_px, peak=p.value,
+                     margin=margin, border=p.border)
 
 
-def fine_tap(fine_scale: float) -> str:
-    """The fine stage's tap at ``fine_scale`` times the store's network scale (see :data:`FINE_TAPS`)."""
+def fine_tap(fine_scale: float, taps: tuple[str, ...] | None = None) -> str:
+    """The fine stage's tap at ``fine_scale`` times the store's network scale: the first (deepest)
+    of the backbone's ``fine`` taps (default: the default backbone's) whose cells are at most
+    :data:`FINE_CELL` network px of the store's scale."""
     lo, hi = FINE_SCALES
     if not lo <= fine_scale <= hi:
         raise QueryError(f"the fine stage's scale must lie in [{lo:g}, {hi:g}], got {fine_scale}")
-    return next(t for t in FINE_TAPS if TAP_STRIDE[t] / fine_scale <= FINE_CELL + 1e-9)
+    taps = taps or BACKBONE_SPECS[DEFAULT_BACKBONE].roles[FINE_ROLE]
+    fit = [t for t in taps if TAP_STRIDE[t] / fine_scale <= FINE_CELL + 1e-9]
+    if not fit:
+        raise QueryError(f"no fine-stage tap of {', '.join(taps)} has cells of at most {FINE_CELL} px at "
+                         f"scale {fine_scale:g}")
+    return fit[0]
 
 
 @torch.no_grad()
@@ -204,10 +239,5 @@ def fine_search(backbone, ref, query: torch.Tensor, col: float, row: float, scal
         return None
     f = backbone.features(torch.from_numpy(rgb)[None], tap)[0]
     f = f / f.norm(dim=0, keepdim=True).clamp_min(1e-6)
-    s = correlate(f, query) / (h * w)
-    i, j = np.unravel_index(int(s.argmax()), s.shape)
-    border = i in (0, s.shape[0] - 1) or j in (0, s.shape[1] - 1)
-    di = _parabola(s[i - 1, j], s[i, j], s[i + 1, j]) if 0 < i < s.shape[0] - 1 else 0.0
-    dj = _parabola(s[i, j - 1], s[i, j], s[i, j + 1]) if 0 < j < s.shape[1] - 1 else 0.0
-    return Match(col=c0 + (j + dj) * cell, row=r0 + (i + di) * cell, peak=float(s[i, j]), margin=0.0,
-                 border=bool(border))
+    p = find_peak(correlate(f, query) / (h * w))
+    return Match(col=c0 + p.col * cell, row=r0 + p.row * cell, peak=p.value, margin=0.0, border=p.border)

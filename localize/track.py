@@ -38,8 +38,9 @@ from geotiles.geodesy import geodesic_m
 
 from .errors import QueryError
 from .flight import Flight
-from .locate import Candidate, Locator
+from .locate import Locator
 from .queries import gsd_from_camera, read_image
+from .search import Candidate
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -209,7 +210,7 @@ class Tracker:
         clf = self.loc.classifier
         if clf is None:
             return list(self.loc.stores)
-        p = clf.predict_image(image, self.loc._cls_backbone)
+        p = clf.predict_image(image, self.loc.classifier_backbone)
         self.votes.append(np.log(np.clip(p, 1e-4, 1.0)))
         return self._ranked()[:2]
 
@@ -224,27 +225,27 @@ class Tracker:
     def _voted(self) -> str | None:
         return next(iter(self._ranked()), None)
 
-    def _search(self, image: np.ndarray, gsd: float, heading: float | None, districts: list[str]) -> Candidate | None:
+    def _search(self, image: np.ndarray, gsd_m: float, heading_deg: float | None, districts: list[str]) -> Candidate | None:
         """A full search of the frame over ``districts``; its best refined answer (a district the
         frame is too small for is skipped)."""
         found: list[Candidate] = []
-        tol = self.opt.heading_tolerance_deg if heading is not None else 0.0
+        tol = self.opt.heading_tolerance_deg if heading_deg is not None else 0.0
         for d in districts:
             try:
-                found += self.loc.locate(image, gsd, heading, heading_tolerance_deg=tol, districts=[d])
+                found += self.loc.locate(image, gsd_m, heading_deg, heading_tolerance_deg=tol, districts=[d])
             except QueryError:
                 continue
         refined = [c for c in found if c.refined]
         return max(refined, key=lambda c: c.support) if refined else None
 
     # -- one frame -----------------------------------------------------------------------------
-    def step(self, image: np.ndarray, time_s: float, heading: float | None, altitude_m: float, fov_deg: float,
+    def step(self, image: np.ndarray, time_s: float, heading_deg: float | None, altitude_m: float, fov_deg: float,
              frame: int = 0, name: str = "") -> FrameTrack:
         """Track one frame (RGB (H, W, 3) uint8) from its readings: compass ``heading`` (degrees,
         None if unknown), ``altitude_m`` above the ground, horizontal ``fov_deg``."""
         t0 = time.perf_counter()
         opt = self.opt
-        gsd = gsd_from_camera(altitude_m, fov_deg, image.shape[1])
+        gsd_m = gsd_from_camera(altitude_m, fov_deg, image.shape[1])
         dt = 0.0 if self.last_time is None else time_s - self.last_time
         self.last_time = time_s
         if self.filter is not None:
@@ -253,56 +254,10 @@ class Tracker:
                 self._drop(time_s)
         if self.tentative is not None and time_s - self.tentative[0] > 10.0:
             self.tentative = None
-        mode, fix, answer = "coast", False, None
         if self.filter is not None:
-            lon, lat = self._lonlat(self.filter.x[:2])
-            district = self.loc.covering(lon, lat)
-            radius = min(3 * self.filter.sigma_m + 10.0, opt.max_search_m)
-            if district is not None:
-                mode = "near"
-                h = None if heading is None else (heading - self.compass_bias) % 360.0
-                try:
-                    if h is None:
-                        raise QueryError("no heading")
-                    answer = self.loc.near(image, gsd * self.altitude_scale, h, district, lon, lat, radius)
-                except QueryError:
-                    answer = None
-                if self._counts(answer):
-                    z = self._xy(answer.lon, answer.lat)
-                    if self.filter.gate(z, opt.fix_sigma_m) <= GATE:
-                        self.filter.update(z, opt.fix_sigma_m)
-                        fix = True
-                        self._learn(answer, heading)
-                self.misses = 0 if fix else self.misses + 1
-                if answer is not None and answer.confidence is not None:
-                    self.quality.append(answer.confidence)
-                # judged from half the window on, so a look-alike is dropped soon after take-off
-                poor = 2 * len(self.quality) >= self.quality.maxlen and float(np.median(self.quality)) < opt.min_quality
-                if self.misses >= opt.max_misses or poor:
-                    self._drop(time_s)
-                elif len(self.quality) == self.quality.maxlen:
-                    self.confirmed = True
+            mode, fix, answer = self._tracking_step(image, gsd_m, heading_deg, time_s)
         else:
-            mode = "search"
-            districts = self._vote(image)
-            answer = self._search(image, gsd * self.altitude_scale, heading, districts)
-            z = self._xy(answer.lon, answer.lat) if answer is not None else None
-            if self._counts(answer) and self._reachable(z, time_s):
-                if self.tentative is not None:
-                    t1, z1 = self.tentative
-                    span = max(time_s - t1, 1e-3)
-                    if np.linalg.norm(z - z1) <= opt.max_speed_mps * span + 3 * opt.fix_sigma_m:
-                        self.filter = _Filter(z, (z - z1) / span, opt.fix_sigma_m,
-                                              math.sqrt(2) * opt.fix_sigma_m / span + opt.accel_mps2)
-                        self.tentative, self.misses, self.confirmed = None, 0, False
-                        self.quality.clear()
-                        fix = True
-                        self._learn(answer, heading)
-                    else:
-                        self.tentative = (time_s, z)
-                else:
-                    self.tentative = (time_s, z)
-                    self._learn(answer, heading)
+            mode, fix, answer = self._lost_step(image, gsd_m, heading_deg, time_s)
         if self.filter is not None:
             state = "tracking" if self.confirmed else "confirming"
             lon, lat = self._lonlat(self.filter.x[:2])
@@ -318,6 +273,65 @@ class Tracker:
             sigma_m=sigma, district=district, confidence=None if answer is None else answer.confidence,
             heading_deg=None if answer is None else answer.heading_deg, seconds=time.perf_counter() - t0,
             answer_lon=None if answer is None else answer.lon, answer_lat=None if answer is None else answer.lat)
+
+    def _tracking_step(self, image: np.ndarray, gsd_m: float, heading_deg: float | None,
+                       time_s: float) -> tuple[str, bool, Candidate | None]:
+        """A frame while the filter holds: searched near its prediction ("near") when a store
+        covers it, else the filter coasts ("coast"); returns (mode, fix, answer)."""
+        opt = self.opt
+        lon, lat = self._lonlat(self.filter.x[:2])
+        district = self.loc.covering(lon, lat)
+        if district is None:
+            return "coast", False, None
+        radius = min(3 * self.filter.sigma_m + 10.0, opt.max_search_m)
+        answer, fix = None, False
+        if heading_deg is not None:  # the near search turns the image by its heading: none, no search
+            h = (heading_deg - self.compass_bias) % 360.0
+            try:
+                answer = self.loc.near(image, gsd_m * self.altitude_scale, h, district, lon, lat, radius)
+            except QueryError:  # the image cannot hold the store's window at this heading
+                answer = None
+        if self._counts(answer):
+            z = self._xy(answer.lon, answer.lat)
+            if self.filter.gate(z, opt.fix_sigma_m) <= GATE:
+                self.filter.update(z, opt.fix_sigma_m)
+                fix = True
+                self._learn(answer, heading_deg)
+        self.misses = 0 if fix else self.misses + 1
+        if answer is not None and answer.confidence is not None:
+            self.quality.append(answer.confidence)
+        # judged from half the window on, so a look-alike is dropped soon after take-off
+        poor = 2 * len(self.quality) >= self.quality.maxlen and float(np.median(self.quality)) < opt.min_quality
+        if self.misses >= opt.max_misses or poor:
+            self._drop(time_s)
+        elif len(self.quality) == self.quality.maxlen:
+            self.confirmed = True
+        return "near", fix, answer
+
+    def _lost_step(self, image: np.ndarray, gsd_m: float, heading_deg: float | None,
+                   time_s: float) -> tuple[str, bool, Candidate | None]:
+        """A frame with no filter ("search"): the classifier's districts searched whole; two
+        answers that agree in time and place start the filter. Returns (mode, fix, answer)."""
+        opt = self.opt
+        answer = self._search(image, gsd_m * self.altitude_scale, heading_deg, self._vote(image))
+        z = self._xy(answer.lon, answer.lat) if answer is not None else None
+        if not (self._counts(answer) and self._reachable(z, time_s)):
+            return "search", False, answer
+        if self.tentative is None:
+            self.tentative = (time_s, z)
+            self._learn(answer, heading_deg)
+            return "search", False, answer
+        t1, z1 = self.tentative
+        span = max(time_s - t1, 1e-3)
+        if np.linalg.norm(z - z1) > opt.max_speed_mps * span + 3 * opt.fix_sigma_m:
+            self.tentative = (time_s, z)
+            return "search", False, answer
+        self.filter = _Filter(z, (z - z1) / span, opt.fix_sigma_m,
+                              math.sqrt(2) * opt.fix_sigma_m / span + opt.accel_mps2)
+        self.tentative, self.misses, self.confirmed = None, 0, False
+        self.quality.clear()
+        self._learn(answer, heading_deg)
+        return "search", True, answer
 
     def _drop(self, time_s: float) -> None:
         """Lose the filter; a confirmed one leaves where it was, which bounds where the drone
@@ -353,11 +367,11 @@ class Tracker:
                 return name
         return None
 
-    def _learn(self, answer: Candidate, heading: float | None) -> None:
+    def _learn(self, answer: Candidate, heading_deg: float | None) -> None:
         """The compass bias and the altimeter's scale, from a fix's estimated heading and scale
         (a running mean, so one poor estimate moves them little)."""
-        if heading is not None and answer.heading_deg is not None:
-            bias = (heading - answer.heading_deg + 180) % 360 - 180
+        if heading_deg is not None and answer.heading_deg is not None:
+            bias = (heading_deg - answer.heading_deg + 180) % 360 - 180
             self.compass_bias += 0.3 * ((bias - self.compass_bias + 180) % 360 - 180)
         if answer.scale and math.isfinite(answer.scale):
             # the answer's scale is relative to the GSD it was searched at (already corrected)
@@ -376,12 +390,12 @@ def track_flight(flight: Flight, locator: Locator, options: TrackOptions | None 
     n = len(flight.readings)
     for k, r in enumerate(flight.readings):
         image = read_image(flight.image_path(k))
-        heading = None if not math.isfinite(r.heading_deg) else r.heading_deg
-        ft = tracker.step(image, r.time_s, heading, r.altitude_m, r.fov_deg, frame=k, name=r.image)
+        heading_deg = None if not math.isfinite(r.heading_deg) else r.heading_deg
+        ft = tracker.step(image, r.time_s, heading_deg, r.altitude_m, r.fov_deg, frame=k, name=r.image)
         if solo is not None and k % max(1, opt.single_every) == 0:
             ft.single = True
-            gsd = gsd_from_camera(r.altitude_m, r.fov_deg, image.shape[1])
-            c = solo._search(image, gsd, heading, solo._vote(image))
+            gsd_m = gsd_from_camera(r.altitude_m, r.fov_deg, image.shape[1])
+            c = solo._search(image, gsd_m, heading_deg, solo._vote(image))
             if c is not None:
                 ft.single_lon, ft.single_lat, ft.single_district = c.lon, c.lat, c.district
                 ft.single_confidence = c.confidence

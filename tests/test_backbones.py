@@ -15,7 +15,8 @@ from localize.backbones import (
     packaged_state_dict,
     tensor_digest,
 )
-from localize.classifier import DistrictClassifier, metrics, plot_confusion, train_head
+from localize.classifier import DistrictClassifier, metrics, train_head
+from localize.classifierreport import plot_confusion
 from localize.errors import ModelError, PreprocessingMismatch, WeightsNotFound
 
 

@@ -39,7 +39,7 @@ def inputs(tmp_path_factory, vgg):
 
     from geotiles.patches import write_patches
     from localize.classifier import train_classifier
-    from localize.featurestore import build_store
+    from localize.featurestore import StoreOptions, build_store
 
     d = tmp_path_factory.mktemp("inputs")
     p: dict[str, Path] = {}
@@ -78,7 +78,7 @@ def inputs(tmp_path_factory, vgg):
     with h5py.File(d / "other.h5", "w") as h5:
         h5["numbers"] = np.arange(10)
     p["other.h5"] = d / "other.h5"
-    p["store.h5"] = build_store(p["map"], d / "store.h5", vgg, window=128, stride=64, district="a").path
+    p["store.h5"] = build_store(p["map"], d / "store.h5", vgg, StoreOptions(window_px=128, stride_px=64), district="a").path
     clf, _ = train_classifier(vgg, p["patches.h5"], epochs=2)
     clf.save(d / "model.pt")
     p["model.pt"] = d / "model.pt"

@@ -127,7 +127,7 @@ def test_cli_flight_errors(tmp_path, run_dus):
 def test_flight_across_a_boundary_is_tracked(demo_flight):
     """The filter converges, stays within 50 m, and switches district within a few frames of
     the boundary."""
-    from catalog.demo import _flight_md
+    from catalog.demoreport import flight_markdown
 
     out, r = demo_flight
     rows = list(csv.DictReader((out / "track.csv").read_text().splitlines()))
@@ -147,7 +147,7 @@ def test_flight_across_a_boundary_is_tracked(demo_flight):
     doc = json.loads((out / "track.geojson").read_text())
     line = [f for f in doc["features"] if f["geometry"] and f["geometry"]["type"] == "LineString"]
     assert len(line) == 1 and len(line[0]["geometry"]["coordinates"]) == r["tracked"]
-    assert "| tracked |" in _flight_md(r)
+    assert "| tracked |" in flight_markdown(r)
 
 
 def test_featureless_frames_do_not_derail_the_track(demo_flight, tmp_path, run_dus):

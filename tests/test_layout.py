@@ -1,5 +1,6 @@
-"""The layout shows the flow: packages import downwards only, no private helpers across packages,
-no import cycles, each package importable on its own, and every command answers --help."""
+"""The layout shows the flow: packages import downwards only, no private names across packages
+(imported or used as attributes), no import cycles (imports inside functions included), each
+package importable on its own, and every command answers --help."""
 
 from __future__ import annotations
 
@@ -60,12 +61,44 @@ def test_no_private_helpers_across_packages():
                 assert not private, f"{name} imports {private} from {mod}"
 
 
+def private_names(path: Path) -> tuple[set[str], list[tuple[int, str]]]:
+    """The private names a module defines (functions, classes, assigned names and attributes) and
+    the private attributes it reads of anything but ``self`` and ``cls``: [(line, name)]."""
+    defined, used = set(), []
+    for n in ast.walk(ast.parse(path.read_text())):
+        if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            defined.add(n.name)
+        elif isinstance(n, ast.Name) and isinstance(n.ctx, ast.Store):
+            defined.add(n.id)
+        elif isinstance(n, ast.Attribute):
+            if isinstance(n.ctx, ast.Store):
+                defined.add(n.attr)
+            elif not (isinstance(n.value, ast.Name) and n.value.id in ("self", "cls")):
+                used.append((n.lineno, n.attr))
+    private = {d for d in defined if d.startswith("_") and not d.startswith("__")}
+    return private, [(line, a) for line, a in used if a.startswith("_") and not a.startswith("__")]
+
+
+def test_no_private_attributes_across_packages():
+    """``obj._name`` where only another package defines ``_name`` (e.g. a dataset's private index)."""
+    defined: dict[str, set[str]] = {p: set() for p in PACKAGES}
+    reads = []
+    for name, path in modules().items():
+        mine, used = private_names(path)
+        pkg = name.split(".")[0]
+        defined[pkg] |= mine
+        reads += [(pkg, name, line, a) for line, a in used]
+    for pkg, name, line, attr in reads:
+        others = [q for q in PACKAGES if q != pkg and attr in defined[q]]
+        assert not others or attr in defined[pkg], f"{name}:{line} reads {attr} of {others[0]}"
+
+
 def test_no_import_cycles():
     mods = modules()
     graph = {}
     for name, path in mods.items():
         deps = set()
-        for mod, names in imports(name, path, top_level_only=True):
+        for mod, names in imports(name, path):
             for cand in [mod] + [f"{mod}.{n}" for n in names]:
                 if cand in mods and cand != name:
                     deps.add(cand)
@@ -113,6 +146,7 @@ def test_every_command_answers_help_and_shares_its_options(run_dus):
     for path, cmd in all_commands(dus):
         code, out, err = run_dus([*path, "--help"])
         assert code == 0 and "Usage: dus " + " ".join(path) in out, (path, err)
+        assert "None]" not in out, f"dus {' '.join(path)} --help prints an empty range"
         for p in cmd.params:
             if not isinstance(p, click.Option):
                 continue

@@ -74,14 +74,14 @@ def test_naip_structure_search_across_dates(shared_data):
 @pytest.mark.slow
 def test_naip_cross_date_retrieval(shared_data, tmp_path):
     from localize.evaluation import Protocol, evaluate_retrieval
-    from localize.featurestore import build_store
+    from localize.featurestore import StoreOptions, build_store
 
     naip = shared_data / "naip"
     b = load_backbone("vgg16", "packaged")
     # 500 m windows (100 px at 5 m), 2010 as the reference, 2020 as the query
     # the stride is one block4 cell (7.1 px, 36 m): a dense store costs the same at any stride
-    s = build_store(naip / "m_4709963_se_14_1_20100629.tif", tmp_path / "naip.h5", b, window=100, stride=7,
-                    district="naip")
+    s = build_store(naip / "m_4709963_se_14_1_20100629.tif", tmp_path / "naip.h5", b,
+                    StoreOptions(window_px=100, stride_px=7), district="naip")
     query_map = naip / "m_4709963_se_14_1_20200831.tif"
     r = evaluate_retrieval([(s.path, query_map)], b, per_district=20, refine=True)["results"]["all"]
     # measured here (3 seeds x 40 queries, README): refined median 2.5 m, 83% within 10 m; the rural

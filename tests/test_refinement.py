@@ -16,17 +16,18 @@ from geotiles.geodesy import geodesic_m
 from geotiles.maps import DistrictMap
 from localize.errors import QueryError
 from localize.evaluation import Protocol, query_windows
-from localize.featurestore import FeatureStore, build_store
-from localize.locate import Locator, search_poses, to_network
+from localize.featurestore import FeatureStore, StoreOptions, build_store
+from localize.locate import Locator
 from localize.queries import CameraReading, fov_from_focal_35mm, image_metadata, read_camera_table, read_query
 from localize.refine import ReferenceMap, correlate, fine_search, fine_tap
+from localize.views import search_poses, to_network
 
 
 @pytest.fixture(scope="module")
 def store300(heliopolis, vgg, tmp_path_factory):
     """A store of 300 px windows: wide queries (sqrt(2) windows, turned) fit the 768 px maps."""
-    return build_store(heliopolis["reference"], tmp_path_factory.mktemp("s300") / "s.h5", vgg, window=300,
-                       stride=30).path
+    return build_store(heliopolis["reference"], tmp_path_factory.mktemp("s300") / "s.h5", vgg,
+                       StoreOptions(window_px=300, stride_px=30)).path
 
 
 def test_fft_correlation_equals_convolution():
@@ -111,7 +112,7 @@ def test_the_fine_stage_at_twice_the_scale_reads_block3(store300, heliopolis, vg
         image = np.ascontiguousarray(rgb.transpose(1, 2, 0))
         for k in (1, 2):
             tap = fine_tap(k)
-            view = to_network(image, float(st.meta["ground_m_per_px"]), st, 0.0, size=st.grid.input_px * k)
+            view = to_network(image, st.gsd_m, st, 0.0, size=st.grid.input_px * k)
             q = vgg.features(torch.from_numpy(np.ascontiguousarray(view.transpose(2, 0, 1)))[None], tap)[0]
             q = q / q.norm(dim=0, keepdim=True).clamp_min(1e-6)
             # started 3 px off on each axis, it comes back to the window's own place

@@ -16,10 +16,11 @@ from geotiles.maps import DistrictMap
 from localize.backbones import load_backbone
 from localize.errors import PreprocessingMismatch, QueryError, StoreError
 from localize.features import Grid, dense_features, patch_features
-from localize.featurestore import FeatureStore, build_store
-from localize.locate import Locator, to_network
+from localize.featurestore import FeatureStore, StoreOptions, build_store
+from localize.locate import Locator
 from localize.queries import gsd_from_camera
 from localize.structure import describe_map
+from localize.views import to_network
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +49,7 @@ def test_store_layout_and_records(store, maps):
         n = len(h5["descriptors"])
         assert h5["cells"].shape == (n, 2) and len(h5["lon"]) == n
     with FeatureStore(store) as st, rasterio.open(maps["reference"]) as ds:
-        assert st.meta["crs"] == ds.crs.to_wkt() and st.transform == ds.transform
+        assert st.meta.crs == ds.crs.to_wkt() and st.transform == ds.transform
         # 100,352 float32 values per window in the paper: at least 40x less here
         assert st.bytes_per_patch * 40 <= 100_352 * 4
         # every window centre is its cell position, through the map's own transform
@@ -102,7 +103,7 @@ def test_structure_candidates_join_the_descriptor_ones(store, maps, vgg, tmp_pat
 
 def test_query_cut_from_reference_is_found_in_place(store, maps, vgg):
     with FeatureStore(store) as st, Locator([st], vgg, top_k=3) as loc:
-        stride = float(st.meta["stride_px"])
+        stride = st.meta.stride_px
         for k in (0, len(st) // 3, len(st) - 1):
             (col, row), = st.upper_left_px(k)
             img, gsd, lon, lat = cut(maps["reference"], int(round(col)), int(round(row)))
@@ -121,7 +122,7 @@ def test_unknown_heading_is_recovered(store, maps, vgg):
         img, gsd, lon, lat = cut(maps["reference"], 100, 150)
         best = loc.locate(np.rot90(img, 1).copy(), gsd)[0]  # turned anticlockwise: its top points east
         assert best.heading_deg == 90.0
-        assert geodesic_m(lon, lat, best.lon, best.lat) <= float(st.meta["stride_px"]) * gsd
+        assert geodesic_m(lon, lat, best.lon, best.lat) <= st.meta.stride_px * gsd
 
 
 def test_refinement_reaches_metres_across_providers(store, maps, vgg):
@@ -153,8 +154,8 @@ def test_dense_features_match_per_patch_ones(maps, vgg):
 
 
 def test_flat_store_and_faiss(maps, vgg, tmp_path):
-    flat = build_store(maps["reference"], tmp_path / "flat.h5", vgg, descriptor="flat", stride=100,
-                       faiss_index="flat")
+    flat = build_store(maps["reference"], tmp_path / "flat.h5", vgg,
+                       StoreOptions(descriptor="flat", stride_px=100, faiss_index="flat"))
     with FeatureStore(flat.path) as st:
         assert st.descriptors.shape[1] == 512 * 14 * 14 and st.bytes_per_patch == 100_352 * 4
         q = st.descriptors[[3]]
@@ -212,7 +213,7 @@ def test_camera_gsd_matches_paper():
 def test_small_query_is_refused(store):
     with FeatureStore(store) as st:
         with pytest.raises(QueryError, match="covers"):
-            to_network(np.zeros((300, 300, 3), np.uint8), float(st.meta["ground_m_per_px"]), st, 0)
+            to_network(np.zeros((300, 300, 3), np.uint8), st.gsd_m, st, 0)
 
 
 RFC7946_POINT_OR_POLYGON = {
@@ -266,7 +267,7 @@ def test_footprint_side_in_ground_metres(store):
         fp = st.georef.footprint(0, 0, 500)
         ring = np.array(fp["coordinates"][0])
         side = geodesic_m(ring[0, 0], ring[0, 1], ring[4, 0], ring[4, 1])
-        assert side == pytest.approx(500 * float(st.meta["ground_m_per_px"]), rel=5e-3)
+        assert side == pytest.approx(500 * st.gsd_m, rel=5e-3)
 
 
 def test_cli_index_and_evaluate_retrieval(maps, tmp_path, run_dus):

@@ -16,6 +16,7 @@ from .options import (
     backbone_option,
     catalog_option,
     existing_file,
+    logger,
     out_dir_option,
     output_option,
     overwrite_option,
@@ -78,7 +79,8 @@ def train_cmd(train_path, val_path, output, backbone, weights, tap, views, epoch
 def evaluate_cmd(model_path, patches, out_dir, overwrite, quiet):
     """Accuracy, per-district precision and recall, and the confusion matrix on test patches."""
     from geotiles.files import atomic_write_text, check_output_dir
-    from localize.classifier import DistrictClassifier, evaluate_classifier, plot_confusion
+    from localize.classifier import DistrictClassifier, evaluate_classifier
+    from localize.classifierreport import plot_confusion
 
     if out_dir:
         check_output_dir(out_dir, overwrite)
@@ -104,9 +106,9 @@ def classify_cmd(model_path, images):
     b = clf.backbone()
     for p in images:
         rgb = read_image(p)
-        gsd = _gsd_of(p)
-        if gsd is not None:  # a georeferenced image says how much ground it shows
-            clf.check_ground_size(min(rgb.shape[:2]) * gsd, str(p))
+        gsd_m = _gsd_of(p)
+        if gsd_m is not None:  # a georeferenced image says how much ground it shows
+            clf.check_ground_size(min(rgb.shape[:2]) * gsd_m, str(p))
         prob = clf.predict_image(rgb, b)
         k = int(prob.argmax())
         click.echo(dumps_json({"image": str(p), "district": clf.classes[k], "probability": float(prob[k]),
@@ -170,7 +172,7 @@ def sweep_cmd(root, windows, out_dir, backbone, weights, train_per_district, tes
     r = sweep([d.artefacts["reference-map"].path for d in ds], [d.artefacts["query-map"].path for d in ds],
               [d.slug for d in ds], windows, out_dir, load_backbone(backbone, weights),
               train_per_district=train_per_district, test_per_district=test_per_district, views=views, seed=seed,
-              fine_tune=fine_tune, log=None if quiet else (lambda m: click.echo(m, err=True)))
+              fine_tune=fine_tune, log=logger(quiet))
     click.echo(dumps_json({"out_dir": str(out_dir), "accuracy": {row["window_px"]: row["accuracy"] for row in r["rows"]}}))
 
 

@@ -40,6 +40,10 @@ class FiniteFloat(click.FloatRange):
             self.fail(f"{value!r} is not a finite number", param, ctx)
         return super().convert(v, param, ctx)
 
+    def _describe_range(self) -> str:
+        # click describes a range with neither bound as "x<=None": an unbounded one says nothing
+        return "" if self.min is None and self.max is None else super()._describe_range()
+
 
 #: Any finite float.
 FINITE = FiniteFloat()

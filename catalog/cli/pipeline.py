@@ -12,7 +12,7 @@ from localize.registry import FAST_BACKBONE
 
 from ..build import STAGES
 from ..presets import PRESETS
-from .options import FINITE, backbone_option, catalog_option, out_dir_option, quiet_option
+from .options import FINITE, backbone_option, catalog_option, logger, out_dir_option, quiet_option
 from .tiles import district_size_option, full_option
 
 jobs_option = click.option("--jobs", "-j", type=click.IntRange(1, 32), default=2, show_default=True,
@@ -62,7 +62,8 @@ def catalog_show(slug, root):
 @click.argument("slug")
 @catalog_option
 @click.option("--name", default=None, help="Display name [default: the slug].")
-@click.option("--bbox", nargs=4, type=FINITE, default=None, metavar="WEST SOUTH EAST NORTH")
+@click.option("--bbox", nargs=4, type=FINITE, default=None, metavar="WEST SOUTH EAST NORTH",
+              help="The district's box, lon/lat degrees (WGS84).")
 @click.option("--geojson", type=click.Path(path_type=Path), default=None, help="RFC 7946 polygon file.")
 @click.option("--reference", "reference", required=True,
               help="Provider of the on-board map, or a local GeoTIFF (copied into the catalog).")
@@ -122,7 +123,7 @@ def build_cmd(root, stages, districts, jobs, backbone, verify, scheduler, worker
     if scheduler is not None and workers is not None:
         raise click.UsageError("give --scheduler or --workers, not both")
     rep = build(root, stages=list(stages) or None, districts=list(districts) or None, jobs=jobs, quiet=True,
-                backbone=backbone, verify=verify, log=None if quiet else (lambda m: click.echo(m, err=True)),
+                backbone=backbone, verify=verify, log=logger(quiet),
                 scheduler=scheduler, workers=workers)
     click.echo(rep.line())
 
@@ -142,7 +143,7 @@ def demo_cmd(out_dir, size_px, jobs, backbone, no_flight, quiet):
     from ..demo import run_demo
 
     run_demo(out_dir, size_px=size_px or DEMO_SIZE_PX, jobs=jobs, quiet=quiet, backbone=backbone, flight=not no_flight,
-             log=(lambda m: None) if quiet else (lambda m: click.echo(m, err=True)))
+             log=logger(quiet) or (lambda m: None))
 
 
 COMMANDS = (catalog_group, build_cmd, demo_cmd)

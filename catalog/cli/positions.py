@@ -16,6 +16,7 @@ from .options import (
     FiniteFloat,
     backbone_option,
     existing_file,
+    logger,
     out_dir_option,
     output_option,
     overwrite_option,
@@ -46,7 +47,9 @@ classifier_option = click.option("--model", "model_path", type=click.Path(dir_ok
 @click.option("--window", type=WINDOW_PX, default=500, show_default=True, help="Window edge, map px.")
 @click.option("--stride", type=click.IntRange(1), default=50, show_default=True,
               help="Window stride, map px (rounded to whole feature cells).")
-@click.option("--layer", "tap", type=click.Choice(STORE_LAYERS), default="block4_pool", show_default=True)
+@click.option("--layer", "tap", type=click.Choice(STORE_LAYERS), default=None,
+              help="Layer whose windows are described [default: the backbone's store layer: vgg16 block4_pool, "
+                   "efficientnet-lite head].")
 @click.option("--mode", type=click.Choice(STORE_MODES), default=STORE_MODES[0], show_default=True,
               help="dense: one pass over the map; patch: one pass per window (the paper's way).")
 @click.option("--descriptor", type=click.Choice(DESCRIPTORS), default=DESCRIPTORS[0], show_default=True)
@@ -63,13 +66,14 @@ def index_cmd(map_path, output, window, stride, tap, mode, descriptor, dims, fai
     """Build a feature store of every window of a district MAP (GeoTIFF)."""
     from geotiles.files import check_not_input, check_output_path
     from localize.backbones import load_backbone
-    from localize.featurestore import build_store
+    from localize.featurestore import StoreOptions, build_store
 
     check_output_path(output, overwrite)
     check_not_input(output, [map_path])
     b = load_backbone(backbone, weights)
-    s = build_store(map_path, output, b, tap=tap, window=window, stride=stride, mode=mode, descriptor=descriptor,
-                    dims=dims, faiss_index=faiss_index, district=district, overwrite=overwrite,
+    options = StoreOptions(tap=tap or b.spec.store_tap, window_px=window, stride_px=stride, mode=mode,
+                           descriptor=descriptor, dims=dims, faiss_index=faiss_index)
+    s = build_store(map_path, output, b, options, district=district, overwrite=overwrite,
                     progress=progress_printer(quiet))
     click.echo(s.line())
 
@@ -189,7 +193,8 @@ def evaluate_retrieval_cmd(stores, query_maps, per_district, top_k, refine, fine
     from geotiles.files import check_output_dir
     from localize.backbones import load_backbone
     from localize.classifier import DistrictClassifier
-    from localize.evaluation import Protocol, evaluate_retrieval, write_evaluation
+    from localize.evaluation import Protocol, evaluate_retrieval
+    from localize.evaluationreport import write_evaluation
 
     if len(stores) != len(query_maps):
         raise click.UsageError(f"{len(stores)} --store for {len(query_maps)} --query-map: give them in pairs")
@@ -199,7 +204,7 @@ def evaluate_retrieval_cmd(stores, query_maps, per_district, top_k, refine, fine
     protocol = Protocol(rotate, 15.0 if heading_tolerance_deg is None else heading_tolerance_deg, scale_error)
     r = evaluate_retrieval(list(zip(stores, query_maps)), b, per_district=per_district, top_k=top_k, refine=refine,
                            fine_scale=fine_scale, seed=seed, classifier=clf, protocol=protocol,
-                           log=None if quiet else (lambda m: click.echo(m, err=True)))
+                           log=logger(quiet))
     out_dir.mkdir(parents=True, exist_ok=True)
     write_evaluation(r, out_dir / "retrieval.json")
     a = r["results"]["all"]

@@ -17,6 +17,7 @@ from .options import (
     FiniteFloat,
     download_options,
     json_option,
+    logger,
     make_download_options,
     output_option,
     overwrite_option,
@@ -39,8 +40,9 @@ full_option = click.option("--full", is_flag=True, help="Synthetic districts at 
 @click.option("--geojson", type=click.Path(path_type=Path), default=None,
               help="Area as an RFC 7946 polygon file; pixels outside it are masked.")
 @click.option("--zoom", "-z", type=int, default=None, help="Tile zoom (0-23).")
-@click.option("--resolution", "gsd_m", type=FINITE, default=None,
-              help="Ground metres per pixel at the area's latitude (the zoom is chosen and reported).")
+@click.option("--gsd", "--resolution", "gsd_m", type=FINITE, default=None,
+              help="Ground metres per pixel at the area's latitude (the zoom is chosen and reported; --resolution "
+                   "is the same).")
 @click.option("--crs", default=None, help="Reproject the output (e.g. EPSG:32636 for UTM metres).")
 @click.option("--crop", is_flag=True, help="Cut to the exact bbox instead of whole tiles.")
 @click.option("--cog", is_flag=True, help="Write a Cloud Optimized GeoTIFF with overviews.")
@@ -75,7 +77,7 @@ def fetch_cmd(provider, bbox, geojson, zoom, gsd_m, crs, crop, cog, compress, ma
         cog=cog, compress=compress, max_tiles=DEFAULT_MAX_TILES if max_tiles is None else max_tiles,
         max_missing=1.0 if allow_missing else (max_missing or 0.0), overwrite=overwrite, quiet=quiet,
         options=make_download_options(workers, rate, timeout, retries, cache_dir, no_cache, user_agent),
-        log=None if quiet else (lambda m: click.echo(m, err=True)),
+        log=logger(quiet),
     )
     click.echo(dumps_json(summary.to_dict()) if as_json else summary.line())
 

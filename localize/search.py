@@ -1,0 +1,452 @@
+"""One query against one district's feature store: the search behind :class:`localize.locate.Locator`.
+
+:class:`DistrictSearch` holds a query image, the poses to try (:mod:`localize.views`) and a
+store, and runs the search in public steps, each a method:
+
+1. :meth:`~DistrictSearch.features`: one forward pass per pose gives the retrieval descriptor
+   (the store's tap) and the refinement cells (the backbone's ``refine`` role).
+2. :meth:`~DistrictSearch.candidates`: the poses' best windows, thinned to distinct places
+   (non-maximum suppression), and, with refinement on a store with an orientation field, the
+   highest peaks of the query's field correlated over the whole map (:mod:`localize.structure`).
+3. :meth:`~DistrictSearch.refine`: each candidate's cells searched over the store's reference
+   cells within a margin around it (:mod:`localize.refine`); its *support* is the peak's margin
+   over its rivals plus a little of the retrieval score and of the structure correlation.
+4. :meth:`~DistrictSearch.residuals`: the best one's heading and scale left over by the pose grid;
+   :meth:`~DistrictSearch.fine`: its position finished by the fine stage.
+
+:meth:`~DistrictSearch.run` is all of it; :meth:`~DistrictSearch.near` is the tracker's step (one
+pose, searched around a predicted position, no retrieval). Its settings are one frozen
+:class:`SearchOptions`; it reads nothing of the locator that made it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+
+from geotiles.maps import DistrictMap
+
+from .backbones import Backbone
+from .errors import QueryError, StoreError
+from .featurestore import FeatureStore
+from .refine import FINE_SCALES, fine_search, fine_tap, parabola_offset
+from .registry import FINE_ROLE, REFINE_ROLE
+from .structure import CELLS_PER_WINDOW, query_template
+from .views import Pose, covers, to_network
+
+#: Weights of the retrieval cosine and of the structure correlation in a candidate's support
+#: (beside its peak margin).
+SCORE_WEIGHT = 0.1
+STRUCTURE_WEIGHT = 0.5
+#: Margin at which confidence reaches 1 - 1/e.
+MARGIN_SCALE = 0.02
+#: Map px each quadrant is searched around (a 5 degree turn moves a quadrant 11 px in a 500 px window).
+QUADRANT_SEARCH_PX = 24.0
+#: The most a quadrant fit may miss its quadrants by (map px, RMS) for its turn to count.
+TURN_FIT_PX = 3.0
+#: Forward passes at once (bounds memory when many poses are tried).
+BATCH = 8
+#: The fine stage's scale (times the store's network scale) when several poses are searched: a
+#: turned view has lost detail to its interpolation, and deeper maps at twice the scale match what
+#: is left best. It costs two passes of about 450 px to block3 (a north-up query takes 3x as long
+#: with it), small beside a wide search's passes; one pose keeps 1.
+WIDE_FINE_SCALE = 2.0
+
+
+@dataclass(frozen=True)
+class SearchOptions:
+    """How a district is searched.
+
+    Parameters
+    ----------
+    top_k:
+        Distinct candidates kept per district (and refined, with ``refine``).
+    refine:
+        Register candidates against the store's reference cells (stores with refinement cells,
+        backbones with a ``refine`` role).
+    unsure:
+        The district classifier's probability under which its two best districts are searched.
+    search_px, nms_px:
+        Map px searched around each candidate, and the distance below which two candidates
+        are the same place [defaults: two and three store strides].
+    fine:
+        With ``refine``, end with the fine stage (maps read from the reference map around the best).
+    fine_scale:
+        The fine stage's network scale, times the store's (see :func:`localize.refine.fine_tap`)
+        [default: 1 for one pose, :data:`WIDE_FINE_SCALE` when several poses are searched].
+    score_weight, structure_weight:
+        Weights of the retrieval cosine and of the structure correlation in a candidate's support.
+    """
+
+    top_k: int = 10
+    refine: bool = False
+    unsure: float = 0.6
+    search_px: float | None = None
+    nms_px: float | None = None
+    fine: bool = True
+    fine_scale: float | None = None
+    score_weight: float = SCORE_WEIGHT
+    structure_weight: float = STRUCTURE_WEIGHT
+
+    def __post_init__(self) -> None:
+        if self.top_k < 1:
+            raise QueryError(f"top_k must be at least 1, got {self.top_k}")
+        if self.fine_scale is not None:
+            lo, hi = FINE_SCALES
+            if not lo <= self.fine_scale <= hi:
+                raise QueryError(f"the fine stage's scale must lie in [{lo:g}, {hi:g}], got {self.fine_scale}")
+
+
+@dataclass
+class Candidate:
+    """One predicted position of a query."""
+
+    district: str
+    x: float  # window centre, map CRS
+    y: float
+    lon: float
+    lat: float
+    col: float  # window upper-left, map pixels
+    row: float
+    heading_deg: float  # where the image's top points (estimated when a tolerance was searched)
+    score: float  # retrieval cosine (of the nearest store window, for a structure candidate)
+    rank: int
+    refined: bool
+    scale: float = 1.0  # estimated GSD factor: the image's ground metres per pixel are gsd_m * scale
+    source: str = "descriptor"  # what proposed it: "descriptor" or "structure"
+    structure: float | None = None  # the orientation fields' correlation where it lies (structure stores)
+    support: float | None = None
+    confidence: float | None = None
+    peak: float | None = None
+    district_probability: float | None = None
+    retrieved_lon: float | None = None  # the retrieval's own answer, before refinement
+    retrieved_lat: float | None = None
+    _view: int = field(default=0, repr=False)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d.pop("_view")
+        return d
+
+
+def confidence(margin: float) -> float:
+    """Confidence in [0, 1) of a refined position from its peak margin."""
+    return float(1.0 - math.exp(-max(margin, 0.0) / MARGIN_SCALE))
+
+
+def upper_left(st: FeatureStore, lon: float, lat: float) -> tuple[float, float]:
+    """Upper-left map px (col, row) of the store's window centred on (lon, lat)."""
+    col, row = st.georef.px(lon, lat)
+    half = st.grid.window_px / 2
+    return col - half, row - half
+
+
+def window_inside(st: FeatureStore, col: float, row: float) -> bool:
+    """Whether the window at upper-left (col, row) lies on the store's valid reference cells."""
+    ref, n = st.reference, st.grid.window_px
+    i0, j0 = int(np.floor(row / ref.cell_px)), int(np.floor(col / ref.cell_px))
+    i1, j1 = int(np.ceil((row + n) / ref.cell_px)), int(np.ceil((col + n) / ref.cell_px))
+    if i0 < 0 or j0 < 0 or i1 > ref.shape[0] or j1 > ref.shape[1]:
+        return False
+    return float(ref.valid[i0:i1, j0:j1].mean()) >= 0.95
+
+
+def _tensor(views: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(views.transpose(0, 3, 1, 2)))
+
+
+def check_searchable(store: FeatureStore, backbone: Backbone, options: SearchOptions) -> None:
+    """Refuse a store and backbone the search cannot use as ``options`` ask: another backbone than
+    the store's, or refinement without the backbone's roles or the store's refinement cells."""
+    store.check_backbone(backbone)
+    if not options.refine:
+        return
+    backbone.role(REFINE_ROLE)  # a backbone without the refinement's roles is refused, naming the role
+    backbone.role(FINE_ROLE)
+    if store.reference is None or store.meta.refine_tap is None:
+        raise StoreError(f"{store.path.name} holds no refinement cells (made by an earlier version): "
+                         f"rebuild it with dus index")
+    if store.meta.refine_tap not in backbone.taps:
+        raise StoreError(f"{store.path.name} keeps {store.meta.refine_tap} cells, which {backbone.name} lacks")
+
+
+class DistrictSearch:
+    """One query image (H, W, 3) uint8 of ``gsd_m`` ground metres per pixel against one district's
+    store, at ``poses`` (those the image is too small for are skipped; if none is left, the first
+    one says why). ``probability``: the district classifier's, recorded on every candidate;
+    ``reference_map``: the store's district map for the fine stage (None: no fine stage). The store
+    and backbone must pass :func:`check_searchable` for ``options``."""
+
+    def __init__(self, store: FeatureStore, backbone: Backbone, image: np.ndarray, gsd_m: float,
+                 poses: list[Pose], options: SearchOptions, *, probability: float | None = None,
+                 reference_map: DistrictMap | None = None) -> None:
+        self.store, self.backbone, self.image, self.gsd_m = store, backbone, image, gsd_m
+        self.options, self.reference_map = options, reference_map
+        fitting = [p for p in poses if self.fits(p)]
+        if not fitting:
+            to_network(image, gsd_m * poses[0].scale, store, poses[0].heading_deg)
+        self.poses, self.probability = fitting, probability
+        self._structure: list[np.ndarray] = []  # structure correlation per pose, when the store has a field
+        self._kernels: dict[int, dict] = {}  # per pose: its query cells' transforms (see refine.correlate)
+        stride = store.meta.stride_px
+        self.search_px = options.search_px if options.search_px is not None else 2 * stride
+        self.nms_px = options.nms_px if options.nms_px is not None else 3 * stride
+        self.fine_scale = options.fine_scale or (WIDE_FINE_SCALE if len(poses) > 1 else 1.0)
+        self.refine_tap = store.meta.refine_tap if options.refine else None
+        self.fine_tap = fine_tap(self.fine_scale, backbone.role(FINE_ROLE) if options.refine else None)
+        # at the store's scale the fine stage's maps come from the poses' own forward pass
+        own = (self.fine_tap,) if self.fine_scale == 1 else ()
+        self.taps = (store.meta.tap, self.refine_tap, *own) if self.refine_tap else (store.meta.tap,)
+        headings = sorted({p.heading_deg for p in self.poses})
+        scales = sorted({p.scale for p in self.poses})
+        self._heading_step = (min((b - a) % 360 for a, b in zip(headings, headings[1:] + headings[:1]))
+                              if len(headings) > 1 else 0.0)
+        self._scale_step = scales[1] - scales[0] if len(scales) > 1 else 0.0
+
+    def fits(self, p: Pose) -> bool:
+        """Whether the image holds the store's window at pose ``p``."""
+        return covers(self.image, self.gsd_m * p.scale, self.store, p.heading_deg)
+
+    def views(self, poses: list[Pose], size: int | None = None) -> np.ndarray:
+        """The query at each pose as the store's window, ``size`` px square [default: the network's input]."""
+        return np.stack([to_network(self.image, self.gsd_m * p.scale, self.store, p.heading_deg, size=size)
+                         for p in poses])
+
+    def features(self, views: np.ndarray, taps: tuple[str, ...]) -> dict[str, torch.Tensor]:
+        """The backbone's maps of ``views`` (N, H, W, 3) at ``taps``: {tap: (N, C, h, w)}, in batches."""
+        parts = [self.backbone.multi_features(_tensor(views[i:i + BATCH]), taps)
+                 for i in range(0, len(views), BATCH)]
+        return {t: torch.cat([p[t] for p in parts]) for t in taps}
+
+    def query_cells(self, feats: dict[str, torch.Tensor]) -> list[torch.Tensor]:
+        """Each pose's refinement cells, encoded as the store's (dims, h, w)."""
+        return [self.store.refine_codec.encode(f) for f in feats[self.refine_tap]]
+
+    def run(self) -> list[Candidate]:
+        """Every step: the candidates, refined (with ``refine``), the best one's residuals and fine stage."""
+        feats = self.features(self.views(self.poses), self.taps)
+        cands = self.candidates(feats)
+        if self.options.refine:
+            qcells = self.query_cells(feats)
+            for c in cands:
+                self.refine(c, qcells)
+            found = [c for c in cands if c.refined]
+            if found:
+                best = max(found, key=lambda c: c.support)
+                self.residuals(best)
+                self.fine(best, feats)
+        return cands
+
+    def candidates(self, feats: dict[str, torch.Tensor]) -> list[Candidate]:
+        """The retrieval's distinct best windows over every pose and, with ``refine`` on a store with an
+        orientation field, the structure search's (places to verify: only refinement can)."""
+        st = self.store
+        codes = st.encode(feats[st.meta.tap].numpy())
+        idx, score = st.search(codes, max(4 * self.options.top_k, 20))
+        cands = self._distinct(idx, score)
+        if st.structure is not None and self.options.refine:
+            cands += self._structure_candidates(cands, codes)
+        return cands
+
+    def near(self, lon: float, lat: float, radius_m: float) -> Candidate | None:
+        """The tracker's step: the image at its one pose, its refinement cells searched within
+        ``radius_m`` of a predicted position (lon, lat), with no retrieval (one forward pass). The
+        heading and scale left over are estimated from where the query's four quadrants fit
+        (:meth:`turn`). None when nothing is found inside the search."""
+        if not self.options.refine:
+            raise QueryError("tracking near a predicted position needs refinement (a backbone with a refine role)")
+        st = self.store
+        # never narrower than a retrieval candidate's search: the margin (and so the confidence)
+        # needs rivals beyond the peak's own cells to mean what it means there
+        search_px = max(radius_m / st.gsd_m, 2 * st.meta.stride_px)
+        feats = self.features(self.views(self.poses), self.taps[1:])
+        col, row = upper_left(st, lon, lat)
+        x, y = st.georef.window_centre(col, row, st.grid.window_px)
+        c = Candidate(st.district, float(x), float(y), float(lon), float(lat), col, row, self.poses[0].heading_deg,
+                      0.0, 1, False, retrieved_lon=float(lon), retrieved_lat=float(lat))
+        qcells = self.query_cells(feats)[0]
+        self.refine(c, [qcells], search_px)
+        if not c.refined:
+            return None
+        pose = (c.heading_deg, c.scale)
+        self.turn(c, qcells)
+        # a small residual leaves the fine stage's view as it is (no second forward pass)
+        small = abs((c.heading_deg - pose[0] + 180) % 360 - 180) < 2 and abs(c.scale / pose[1] - 1) < 0.02
+        self.fine(c, feats, reuse=small)
+        return c
+
+    def turn(self, best: Candidate, qcells: torch.Tensor) -> bool:
+        """Heading and scale residuals of a refined candidate from its query's four quadrants:
+        each is searched close around where it should lie, and the rotation and scale that best
+        map the quadrants' expected centres onto where they fit (least squares about the
+        window's centre) correct the candidate's heading and scale. False when the quadrants do
+        not agree (nothing changed)."""
+        ref = self.store.reference
+        _, h, w = qcells.shape
+        h2, w2 = h // 2, w // 2
+        expected, found = [], []
+        for i0, j0 in ((0, 0), (0, w - w2), (h - h2, 0), (h - h2, w - w2)):
+            m = ref.search(qcells[:, i0:i0 + h2, j0:j0 + w2], best.col + j0 * ref.cell_px,
+                           best.row + i0 * ref.cell_px, QUADRANT_SEARCH_PX)
+            if m is None or m.border:
+                return False
+            centre = np.array([j0 + w2 / 2, i0 + h2 / 2]) * ref.cell_px
+            expected.append(centre)
+            found.append(centre + [m.col - best.col - j0 * ref.cell_px, m.row - best.row - i0 * ref.cell_px])
+        p = np.array(expected) - np.mean(expected, 0)
+        q = np.array(found) - np.mean(found, 0)
+        # map px, y down: a positive angle turns the reference content clockwise from the view
+        angle = math.degrees(math.atan2(float(np.sum(p[:, 0] * q[:, 1] - p[:, 1] * q[:, 0])), float(np.sum(p * q))))
+        stretch = float(np.sum(p * q) / np.sum(p * p))
+        a = math.radians(angle)
+        fit = stretch * p @ np.array([[math.cos(a), math.sin(a)], [-math.sin(a), math.cos(a)]])
+        # four quadrants that disagree with one turn and scale (a poor or partial match) say nothing
+        if abs(angle) > 15 or not 0.8 < stretch < 1.25 or np.sqrt(np.mean((q - fit) ** 2)) > TURN_FIT_PX:
+            return False
+        best.heading_deg = float((best.heading_deg + angle) % 360.0)  # clockwise in map px is clockwise on the ground
+        best.scale = float(best.scale * stretch)
+        return True
+
+    def fine(self, best: Candidate, feats: dict[str, torch.Tensor], reuse: bool = False) -> None:
+        """Metres: the best candidate's position from :attr:`fine_tap` maps of the query at its
+        (estimated) pose and of the store's reference map read around it at :attr:`fine_scale`,
+        within two refinement cells (skipped when the map is gone). ``feats``: the poses' own
+        maps, used at scale 1 when the pose is unchanged (or ``reuse``); at any other scale the
+        query is read again at that scale (one more forward pass)."""
+        ref = self.reference_map if self.options.fine else None
+        if ref is None:
+            return
+        g, tap = self.store.grid, self.fine_tap
+        pose = Pose(best.heading_deg, best.scale)
+        if not self.fits(pose):
+            pose = self.poses[best._view]
+        size = int(round(g.input_px * self.fine_scale))
+        if self.fine_scale == 1 and (reuse or pose == self.poses[best._view]):
+            q = feats[tap][best._view]
+        else:
+            q = self.features(self.views([pose], size), (tap,))[tap][0]
+        q = q / q.norm(dim=0, keepdim=True).clamp_min(1e-6)
+        m = fine_search(self.backbone, ref, q, best.col, best.row, g.scale * size / g.input_px,
+                        2 * self.store.reference.cell_px, tap)
+        if m is not None and not m.border:
+            self.place(best, m.col, m.row)
+
+    def _distinct(self, idx: np.ndarray, score: np.ndarray) -> list[Candidate]:
+        """The best windows over every pose, thinned so no two are within ``nms_px``."""
+        st = self.store
+        pool = sorted(((float(s), int(i), v) for v in range(len(idx)) for i, s in zip(idx[v], score[v])),
+                      reverse=True)
+        kept: list[Candidate] = []
+        for s, i, v in pool:
+            (col, row), = st.upper_left_px(i)
+            if any(math.hypot(col - c.col, row - c.row) < self.nms_px for c in kept):
+                continue
+            kept.append(Candidate(st.district, float(st.x[i]), float(st.y[i]), float(st.lon[i]), float(st.lat[i]),
+                                  float(col), float(row), self.poses[v].heading_deg, s, 0, False,
+                                  scale=self.poses[v].scale, district_probability=self.probability,
+                                  retrieved_lon=float(st.lon[i]), retrieved_lat=float(st.lat[i]), _view=v))
+            if len(kept) == self.options.top_k:
+                break
+        return kept
+
+    def _structure_candidates(self, found: list[Candidate], codes: np.ndarray) -> list[Candidate]:
+        """Up to ``top_k`` places where the query's orientation field correlates best with the
+        map's at any pose, none within ``nms_px`` of another candidate or of ``found``; each
+        scored by the query's descriptor (at its pose) against the nearest store window. Every
+        candidate's structure correlation is recorded."""
+        st, sm = self.store, self.store.structure
+        self._structure = [sm.scores(query_template(v)) for v in self.views(self.poses, CELLS_PER_WINDOW)]
+        pool = sorted(((pk.score, v, pk) for v, s in enumerate(self._structure)
+                       for pk in sm.peaks(s, self.options.top_k, self.nms_px)), key=lambda t: -t[0])
+        added: list[Candidate] = []
+        half = st.grid.window_px / 2
+        for _, v, pk in pool:
+            if len(added) == self.options.top_k:
+                break
+            if any(math.hypot(pk.col - c.col, pk.row - c.row) < self.nms_px for c in found + added):
+                continue
+            x, y = st.georef.window_centre(pk.col, pk.row, st.grid.window_px)
+            lon, lat = st.georef.lonlat(pk.col + half, pk.row + half)
+            k = int(np.argmin((st.x - x) ** 2 + (st.y - y) ** 2))
+            p = self.poses[v]
+            added.append(Candidate(st.district, float(x), float(y), float(lon), float(lat), pk.col, pk.row,
+                                   p.heading_deg, float(st.descriptors[k] @ codes[v]), 0, False, scale=p.scale,
+                                   source="structure", district_probability=self.probability,
+                                   retrieved_lon=float(lon), retrieved_lat=float(lat), _view=v))
+        for c in found + added:
+            c.structure = self._structure_at(c)
+        return added
+
+    def _structure_at(self, c: Candidate) -> float | None:
+        """The structure correlation of the candidate's window at its pose (None off the valid map)."""
+        v = self.store.structure.at(self._structure[c._view], c.col, c.row)
+        return v if math.isfinite(v) else None
+
+    def _near_poses(self, v: int) -> list[int]:
+        """The poses next to pose ``v`` on the grid of poses (one heading and one scale step either
+        side), itself included."""
+        p, hs, ss = self.poses[v], self._heading_step, self._scale_step
+        return [k for k, q in enumerate(self.poses)
+                if abs((q.heading_deg - p.heading_deg + 180) % 360 - 180) <= 1.01 * hs
+                and abs(q.scale - p.scale) <= 1.01 * ss]
+
+    def refine(self, c: Candidate, qcells: list[torch.Tensor], search_px: float | None = None) -> None:
+        """Search the candidate's neighbourhood (``search_px`` map px around it [default: the
+        search's]) with the query at its pose and the poses next to it; move it to the highest
+        peak that is not on the edge of its search, and take that pose's heading and scale."""
+        best, view = None, 0
+        margin = self.search_px if search_px is None else search_px
+        for v in self._near_poses(c._view):
+            m = self.store.reference.search(qcells[v], c.col, c.row, margin, self._kernels.setdefault(v, {}))
+            if m is not None and not m.border and (best is None or m.peak > best.peak):
+                best, view = m, v
+        if best is not None:
+            c._view, c.heading_deg, c.scale = view, self.poses[view].heading_deg, self.poses[view].scale
+            c.peak, c.refined = best.peak, True
+            self.place(c, best.col, best.row)
+            c.support, c.confidence = best.margin + self.options.score_weight * c.score, confidence(best.margin)
+            if self._structure:
+                c.structure = self._structure_at(c)
+                c.support += self.options.structure_weight * (c.structure or 0.0)
+
+    def place(self, c: Candidate, col: float, row: float) -> None:
+        """Move a candidate's window to upper-left (col, row) map px."""
+        st, g = self.store, self.store.grid
+        c.col, c.row = col, row
+        x, y = st.georef.window_centre(col, row, g.window_px)
+        lon, lat = st.georef.lonlat(col + g.window_px / 2, row + g.window_px / 2)
+        c.x, c.y, c.lon, c.lat = float(x), float(y), float(lon), float(lat)
+
+    def residuals(self, best: Candidate) -> None:
+        """Estimate the heading and scale left over by the pose grid: poses half a step either side
+        of the best one, searched close around its position; a parabola through the three peaks."""
+        steps = []
+        if self._heading_step:
+            steps.append(("heading_deg", self._heading_step / 2))
+        if self._scale_step:
+            steps.append(("scale", self._scale_step / 2))
+        near = 2 * self.store.reference.cell_px
+        for attr, delta in steps:
+            base = getattr(best, attr)
+            trial = [Pose(best.heading_deg + (d if attr == "heading_deg" else 0.0),
+                          best.scale + (d if attr == "scale" else 0.0)) for d in (-delta, delta)]
+            if not all(self.fits(p) for p in trial):
+                continue
+            feats = self.features(self.views(trial), (self.refine_tap,))[self.refine_tap]
+            peaks = [best.peak]
+            moves = []
+            for f in feats:
+                m = self.store.reference.search(self.store.refine_codec.encode(f), best.col, best.row, near)
+                peaks.append(m.peak if m is not None else -np.inf)
+                moves.append(m)
+            lo, mid, hi = peaks[1], peaks[0], peaks[2]
+            if np.isfinite(lo) and np.isfinite(hi):
+                off = parabola_offset(lo, mid, hi)
+                setattr(best, attr, (base + off * delta) % 360.0 if attr == "heading_deg" else base + off * delta)
+                k = int(np.argmax(peaks))
+                if k:  # a half-step pose fits better: its position too
+                    best.peak = moves[k - 1].peak
+                    self.place(best, moves[k - 1].col, moves[k - 1].row)

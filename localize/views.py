@@ -1,0 +1,119 @@
+"""The query as the network sees it: poses to try, and the store's window cut from the image.
+
+A *pose* is a heading (where the image's top points, degrees clockwise from north) and a
+factor on the image's ground sampling distance. :func:`to_network` resamples a query image
+(H, W, 3) uint8 of ``gsd_m`` ground metres per pixel to a store's network scale, turns it
+north-up and cuts the store's window about its centre.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+from .errors import QueryError
+from .features import Grid
+
+#: Headings tried when none is given (the refinement's block3 match fades beyond about 5 degrees
+#: off: 10 degree steps leave at most 5), and the widest step inside a heading tolerance (degrees).
+ROTATION_STEP_DEG = 10.0
+TOLERANCE_STEP_DEG = 7.5
+#: Scales tried inside a GSD tolerance, this far apart.
+SCALE_STEP = 0.05
+@dataclass(frozen=True)
+class Pose:
+    """How a query view is made: the heading its top points to (degrees clockwise from north)
+    and the factor its ground sampling distance is multiplied by."""
+
+    heading_deg: float
+    scale: float = 1.0
+
+
+def search_poses(heading_deg: float | None, heading_tolerance_deg: float = 0.0,
+                 scale_tolerance: float = 0.0) -> list[Pose]:
+    """The poses to try: headings (the given one, every :data:`TOLERANCE_STEP_DEG` or finer within
+    the tolerance, or every :data:`ROTATION_STEP_DEG` of the circle when unknown) times scales
+    (1, and every :data:`SCALE_STEP` within the GSD tolerance)."""
+    if heading_deg is not None and not math.isfinite(heading_deg):
+        raise QueryError(f"heading must be a finite number of degrees, got {heading_deg}")
+    if not 0 <= heading_tolerance_deg <= 180:
+        raise QueryError(f"heading tolerance must lie in [0, 180] degrees, got {heading_tolerance_deg}")
+    if not 0 <= scale_tolerance < 0.5:
+        raise QueryError(f"scale tolerance must lie in [0, 0.5), got {scale_tolerance}")
+    if heading_deg is None:
+        headings = list(np.arange(0.0, 360.0, ROTATION_STEP_DEG))
+    elif heading_tolerance_deg > 0:
+        n = max(1, math.ceil(heading_tolerance_deg / TOLERANCE_STEP_DEG))
+        headings = [heading_deg + heading_tolerance_deg * k / n for k in range(-n, n + 1)]
+    else:
+        headings = [heading_deg]
+    n = math.ceil(scale_tolerance / SCALE_STEP - 1e-9)
+    scales = [1.0 + scale_tolerance * k / n for k in range(-n, n + 1)] if n else [1.0]
+    return [Pose(float(h) % 360.0, float(s)) for h in headings for s in scales]
+
+
+class Windowed(Protocol):
+    """What :func:`to_network` needs of a store: its windows' grid and ground metres per map pixel."""
+
+    grid: Grid
+    gsd_m: float
+
+
+def covers(image: np.ndarray, gsd_m: float, store: Windowed, heading_deg: float | None) -> bool:
+    """Whether the image holds the store's north-up window about its centre when turned from
+    ``heading_deg`` (3% short is tolerated)."""
+    a = math.radians(heading_deg or 0.0)
+    need_m = store.grid.window_px * store.gsd_m
+    return min(image.shape[:2]) * gsd_m / (abs(math.cos(a)) + abs(math.sin(a))) >= 0.97 * need_m
+
+
+def to_network(image: np.ndarray, gsd_m: float, store: Windowed, heading_deg: float | None,
+               size: int | None = None) -> np.ndarray:
+    """The query (H, W, 3) uint8 as the store's network input (size, size, 3): the north-up window
+    of the store's ground size about the image's centre, at the store's network scale.
+
+    The image is area-averaged to the network scale first (as the store read its map), then
+    turned so north is up (its top points to ``heading_deg``, clockwise from north) and cut
+    about its exact centre (bilinear, sub-pixel); a north-up image whose centred window falls
+    on whole pixels is cut and resized directly, with no interpolation beyond the area average.
+    """
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise QueryError(f"query images must be RGB (H, W, 3), got shape {image.shape}")
+    if not gsd_m > 0 or not math.isfinite(gsd_m):
+        raise QueryError(f"ground sampling distance must be a positive number of metres, got {gsd_m}")
+    g = store.grid
+    size = size or g.input_px
+    need_m = g.window_px * store.gsd_m
+    h, w = image.shape[:2]
+    a = math.radians(heading_deg or 0.0)
+    if not covers(image, gsd_m, store, heading_deg):
+        side_m = min(h, w) * gsd_m / (abs(math.cos(a)) + abs(math.sin(a)))
+        raise QueryError(f"the query covers {side_m:.0f} m, the store's windows {need_m:.0f} m: "
+                         "use a store built with a smaller --window, or a wider image")
+    crop = need_m / gsd_m  # query px the window spans
+    if not heading_deg:
+        c = int(round(crop))
+        if c <= min(h, w) and (h - c) % 2 == 0 and (w - c) % 2 == 0:
+            r0, c0 = (h - c) // 2, (w - c) // 2
+            return cv2.resize(image[r0:r0 + c, c0:c0 + c], (size, size), interpolation=cv2.INTER_AREA)
+    f = size / crop  # network px per query px
+    if f < 1:
+        nw, nh = max(1, round(w * f)), max(1, round(h * f))
+        image = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
+        kx, ky = w / nw / crop * size, h / nh / crop * size  # small px per network px, per axis (about 1)
+        kx, ky = 1 / kx, 1 / ky
+        h, w = nh, nw
+    else:
+        kx = ky = 1 / f
+    # network px (cv2 centres) -> image px: the image shows north-up ground turned anticlockwise by
+    # the heading, so a north-up offset turns by the heading into the image
+    cos, sin = math.cos(a), math.sin(a)
+    m = np.array([[kx * cos, kx * sin, 0.0], [-ky * sin, ky * cos, 0.0]])
+    cout = (size - 1) / 2
+    m[:, 2] = [(w - 1) / 2 - (m[0, 0] + m[0, 1]) * cout, (h - 1) / 2 - (m[1, 0] + m[1, 1]) * cout]
+    return cv2.warpAffine(image, m, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REFLECT)
