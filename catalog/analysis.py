@@ -12,6 +12,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from geotiles.synthetic import DEMO_SIZE_PX
+
 from .errors import CatalogNotFound
 from .store import DistrictCatalog
 
@@ -30,10 +32,11 @@ PAPER: dict[str, Any] = {
 }
 
 
-def demo_catalog(path: str | Path = "demo-out/catalog", *, size_px: int = 512, flight: bool = False,
+def demo_catalog(path: str | Path = "demo-out/catalog", *, size_px: int = DEMO_SIZE_PX, flight: bool = False,
                  log=print) -> DistrictCatalog:
     """Open the catalog at ``path``; if it is absent and ``path`` is a demo's ``catalog`` folder,
-    run the demo (``size_px`` districts, with its flight when ``flight``) to make it first."""
+    run the demo (``size_px`` districts: by default the demo's own, which every notebook's
+    default parameters fit; with its flight when ``flight``) to make it first."""
     path = Path(path)
     if (path / "catalog.json").is_file():
         return DistrictCatalog.open(path)
@@ -44,6 +47,41 @@ def demo_catalog(path: str | Path = "demo-out/catalog", *, size_px: int = 512, f
     log(f"no catalog at {path}: running the demo into {path.parent} ({size_px} px districts)")
     run_demo(path.parent, size_px=size_px, flight=flight, log=log)
     return DistrictCatalog.open(path)
+
+
+def demo_flight(root: str | Path = "demo-out", *, log=print) -> DistrictCatalog:
+    """The flight catalog of a demo folder (``flight-catalog/``, beside ``flight/`` and
+    ``track.csv``): opened when there, else made: the demo's flight stage alone when the folder
+    holds a demo without its flight (``dus demo --no-flight``, or a notebook's), the whole demo
+    when it holds none."""
+    root = Path(root)
+    done = (root / "flight-catalog" / "catalog.json").is_file() and (root / "track.csv").is_file()
+    if not done:
+        if (root / "catalog" / "catalog.json").is_file():
+            from .demo import claim_demo_folder, flight_stage
+
+            claim_demo_folder(root)
+            log(f"{root} holds a demo without its flight: flying it")
+            flight_stage(root, log=log)
+        else:
+            demo_catalog(root / "catalog", flight=True, log=log)
+    return DistrictCatalog.open(root / "flight-catalog")
+
+
+def fitting_windows(maps: list[str | Path], windows: list[int], log=print) -> list[int]:
+    """The ``windows`` (px) that every map holds whole, the others named with what to change."""
+    from geotiles.maps import DistrictMap
+
+    sides = []
+    for p in maps:
+        with DistrictMap(p) as m:
+            sides.append(min(m.width, m.height))
+    side = min(sides, default=0)
+    keep = [w for w in windows if w <= side]
+    if len(keep) < len(windows):
+        log(f"windows {[w for w in windows if w > side]} px left out: the smallest district map is {side} px "
+            f"(lower WINDOWS, or use a catalog of larger districts)")
+    return keep
 
 
 def retrieval_results(cat: DistrictCatalog) -> dict:

@@ -25,7 +25,7 @@ from typing import Any
 from geotiles import interrupts
 from localize.registry import DEFAULT_BACKBONE, DEFAULT_TAP
 
-from .errors import CorruptCatalog, UnknownStage
+from .errors import CatalogError, CorruptCatalog, NothingToBuild, UnknownStage
 from .store import District, DistrictCatalog, projection_of
 from .tasks import Blocks, BuildContext, Task, mirrored
 
@@ -160,7 +160,12 @@ def _patch_tasks(cat: DistrictCatalog, d: District) -> list[Task]:
             write_patches([src], out, names=[d.slug], overwrite=True, **p)
 
         def blocks(src=art.path, p=p):
-            from geotiles.patches import PatchOptions, patch_bands, planned, write_patch_band
+            from geotiles.patches import (
+                PatchOptions,
+                patch_bands,
+                planned,
+                write_patch_band,
+            )
 
             options = PatchOptions(**p)
             with planned([src], [d.slug], options) as plan:
@@ -255,7 +260,11 @@ def _index_tasks(cat: DistrictCatalog, d: District) -> list[Task]:
                     overwrite=True, features=features)
 
     def blocks():
-        from localize.featurestore import read_store_blocks, store_blocks, write_store_block
+        from localize.featurestore import (
+            read_store_blocks,
+            store_blocks,
+            write_store_block,
+        )
 
         cut = store_blocks(art.path, options())
 
@@ -323,7 +332,12 @@ def city_index_tasks(ctx: BuildContext, districts: list[District]) -> list[Task]
                          seed=p["seed"], features=features, overwrite=True)
 
     def blocks():
-        from localize.featurestore import StoreOptions, read_store_blocks, store_blocks, write_store_block
+        from localize.featurestore import (
+            StoreOptions,
+            read_store_blocks,
+            store_blocks,
+            write_store_block,
+        )
 
         options = [StoreOptions(tap=p["tap"], window_px=q["window"]) for q in sized]
         work = [(k, b) for k, a in enumerate(arts) for b in store_blocks(a.path, options[k])]
@@ -388,6 +402,19 @@ def build(root: str | Path, *, stages: list[str] | None = None, jobs: int = 1, q
     return _build(ctx, stages, districts, jobs, log, None)
 
 
+def _keep_districts(cat: DistrictCatalog, task: Task) -> None:
+    """Refuse to replace a catalog-wide artefact built from districts the new one would leave out
+    (``--district`` picking fewer): a seven-district city index is not silently made a one-district one."""
+    old = cat.city_artefacts().get(task.key) if task.slug is None else None
+    if old is None or not old.path.is_file() or "districts" not in task.params:
+        return
+    had = set(old.provenance.get("parameters", {}).get("districts") or [])
+    lost = sorted(had - set(task.params["districts"]))
+    if lost:
+        raise CatalogError(f"{old.path.name} was built from {len(had)} districts; this build would drop {', '.join(lost)}: "
+                           f"build it for every district (no --district), or remove {old.path.name} first")
+
+
 def _build(ctx: BuildContext, stages: list[str] | None, districts: list[str] | None, jobs: int,
            log: Callable[[str], None] | None, client: Any) -> BuildReport:
     """Make and run every stage's tasks (see :func:`build`)."""
@@ -404,11 +431,15 @@ def _build(ctx: BuildContext, stages: list[str] | None, districts: list[str] | N
             for d in picked:
                 cat.district_dir(d.slug)
         tasks = STAGES[stage](ctx, picked)
+        if stages and not tasks and stage != "fetch":  # a fetch of local maps only has nothing to do
+            raise NothingToBuild(f"stage {stage} has nothing to build from in {cat.root} (its inputs are not built: "
+                                 f"run dus build -c {cat.root} first, or the stages before {stage})")
         todo = []
         for t in tasks:
             if cat.up_to_date(t.slug, t.key, t.params, verify=ctx.verify):
                 report.skipped.append(f"{t.slug or cat.root.name}/{t.key}")
             else:
+                _keep_districts(cat, t)
                 todo.append(t)
 
         def record(task: Task, projection: dict[str, Any] | None) -> str:

@@ -17,7 +17,11 @@ sees (one machine, NFS, a cluster's shared disk).
 from __future__ import annotations
 
 import functools
+import logging
+import os
 import shutil
+import signal
+import threading
 import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -54,9 +58,22 @@ def cluster_client(scheduler: str | None = None, workers: int | None = None) -> 
         return
     if workers < 1:  # type: ignore[operator]
         raise ClusterError(f"workers must be >= 1, got {workers}")
-    # one thread per worker: the nanny sets OMP/MKL threads to 1, so torch does not oversubscribe
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                      silence_logs=40) as cluster, Client(cluster) as client:
+    # one thread per worker: the nanny sets OMP/MKL threads to 1, so torch does not oversubscribe.
+    # The workers start with Ctrl-C ignored (an ignored signal stays ignored in the processes they
+    # start): a terminal's SIGINT reaches the whole process group, and only the client is to act on
+    # it, closing the cluster; the cluster's own shutdown chatter is silenced with it.
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN) if threading.current_thread() is threading.main_thread() \
+        else None
+    # the processes it starts see this: an interrupted cluster leaves multiprocessing's semaphores
+    # to its resource tracker, which would warn of them at exit
+    os.environ.setdefault("PYTHONWARNINGS", "ignore:resource_tracker:UserWarning")
+    try:
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                               silence_logs=logging.CRITICAL)
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGINT, old)
+    with cluster, Client(cluster) as client:
         yield client
 
 

@@ -9,14 +9,13 @@ both renderings. Each later capability adds its stage here.
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from geotiles.errors import InvalidParameter, OutputError
+from geotiles.errors import InvalidParameter, OutputError, first_line
 from geotiles.files import atomic_copy, atomic_write_text, dumps_json
 from geotiles.maps import DistrictMap
 from geotiles.samplers import GridSampler
@@ -49,36 +48,40 @@ DEMO_OUTPUTS = ("catalog", "flight-catalog", "thumbnails", "flight", "districts.
 DEMO_MARK = ".dus-demo.json"
 
 
-def _is_legacy_demo(out: Path) -> bool:
-    try:
-        r = json.loads((out / "report.json").read_text())
-    except (OSError, ValueError):
-        return False
-    return isinstance(r, dict) and r.get("city") == "synthetic7" and "stages" in r
-
-
 def reuse_catalog(root: Path, preset: str, size_px: int) -> None:
     """Keep the catalog an earlier (perhaps interrupted) demo run left at ``root`` if it is of
-    ``preset`` at ``size_px``, so the build resumes; otherwise make it anew."""
+    ``preset`` at ``size_px``, so the build resumes; otherwise make it anew, removing only the
+    files that catalog lists as its own (:meth:`DistrictCatalog.files`), never a whole tree."""
+    if root.is_symlink():
+        raise OutputError(f"{root} is a symbolic link: the demo writes its catalog only in its own folder")
     if root.exists():
         want = {t.slug: t.providers for t in preset_districts(preset, size_px=size_px)}
         try:
-            same = {d.slug: d.providers for d in DistrictCatalog.open(root).districts()} == want
-        except CatalogError:
-            same = False
+            old = DistrictCatalog.open(root)
+            same = {d.slug: d.providers for d in old.districts()} == want
+            files = old.files()
+        except CatalogError as exc:
+            raise OutputError(f"the demo's catalog at {root} is damaged ({first_line(exc)}): remove it, or give "
+                              "--out-dir a new folder") from None
         if same:
             return
-        shutil.rmtree(root)
+        for f in files:
+            if f.is_file() and root.resolve() in f.resolve().parents:
+                f.unlink()
     DistrictCatalog.init(root, preset, size_px=size_px)
 
 
 def claim_demo_folder(out: Path) -> None:
     """Make ``out`` the demo's: a new or empty folder, or one an earlier demo made (its
-    :data:`DEMO_MARK`); refuse any other folder, so that no file of the user's is touched."""
-    if out.exists() and not out.is_dir():
-        raise OutputError(f"demo folder is a file: {out}")
-    if out.is_dir() and any(out.iterdir()) and not (out / DEMO_MARK).is_file() and not _is_legacy_demo(out):
+    :data:`DEMO_MARK`, and nothing else, says so); refuse any other folder, and any of the demo's
+    outputs there that is a symbolic link, so that no file of the user's is touched."""
+    if out.is_symlink() or (out.exists() and not out.is_dir()):
+        raise OutputError(f"demo folder is a file or a symbolic link: {out}")
+    if out.is_dir() and any(out.iterdir()) and not (out / DEMO_MARK).is_file():
         raise OutputError(f"{out} holds files the demo did not make: give --out-dir a new or empty folder")
+    links = [name for name in DEMO_OUTPUTS if (out / name).is_symlink()]
+    if links:
+        raise OutputError(f"{out / links[0]} is a symbolic link: the demo replaces only its own files")
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / DEMO_MARK, dumps_json({"outputs": list(DEMO_OUTPUTS)}) + "\n")
 

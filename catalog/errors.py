@@ -28,6 +28,10 @@ class UnknownStage(CatalogError, ValueError):
     """A build stage name that is not known."""
 
 
+class NothingToBuild(CatalogError, FileNotFoundError):
+    """A stage asked for whose inputs are not built yet; the message says what to build first."""
+
+
 class InvalidSlug(CatalogError, ValueError):
     """A district slug that is not lowercase letters, digits and dashes."""
 

@@ -41,9 +41,17 @@ def store_paths(cat: DistrictCatalog) -> dict[str, Path]:
 
 
 def reference_maps(cat: DistrictCatalog) -> dict[str, Path]:
-    """Every district's reference map file."""
-    return {d.slug: d.artefacts["reference-map"].path for d in cat.districts()
-            if "reference-map" in d.artefacts and d.artefacts["reference-map"].path.is_file()}
+    """Every district's reference map file; one recorded but gone is a :class:`MissingArtefact`."""
+    out = {}
+    for d in cat.districts():
+        art = d.artefacts.get("reference-map")
+        if art is None:
+            continue
+        if not art.path.is_file():
+            raise MissingArtefact(f"{d.slug}'s reference map {art.path} is gone: rebuild it (dus build -c {cat.root} "
+                                  "--stage fetch) or add the district again")
+        out[d.slug] = art.path
+    return out
 
 
 def classifier_path(cat: DistrictCatalog) -> Path | None:

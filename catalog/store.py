@@ -30,8 +30,16 @@ from shapely.geometry import box, mapping, shape
 
 from geotiles import __version__
 from geotiles.files import atomic_write_bytes, dumps_json, sha256_file
+from geotiles.text import check_label
 
-from .errors import CatalogError, CatalogExists, CatalogNotFound, CorruptCatalog, DistrictNotFound, InvalidSlug
+from .errors import (
+    CatalogError,
+    CatalogExists,
+    CatalogNotFound,
+    CorruptCatalog,
+    DistrictNotFound,
+    InvalidSlug,
+)
 from .presets import DistrictTemplate, preset_districts
 
 _SLUG = re.compile(r"^[a-z0-9](?:[a-z0-9-]{0,62}[a-z0-9])?$")
@@ -68,6 +76,39 @@ def _is_link(link: object) -> bool:
     if not isinstance(link, dict):
         raise CorruptCatalog("a catalog link is not an object")
     return link.get("rel") not in ("self", "root")
+
+
+def _share(a, b) -> float:
+    """The share of ``a``'s area (lon/lat degrees, fine for a ratio over one district) that ``b`` covers."""
+    return float(a.intersection(b).area / a.area) if a.area else 0.0
+
+
+def local_maps_overlap(maps: dict[str, str | Path], geometry: dict | None = None) -> dict[str, float]:
+    """Check a district's local maps (``{role: GeoTIFF}``, a ``reference`` among them) before they
+    are added: each opens, its size is within the limit and its first and last blocks decode
+    (:meth:`geotiles.maps.DistrictMap.check_readable`), every other map overlaps the reference one,
+    and ``geometry`` (lon/lat), if given, lies on it. Returns the share of each other map, and of
+    the polygon, that the reference map covers."""
+    from geotiles.maps import DistrictMap
+
+    outlines = {}
+    for role, path in maps.items():
+        with DistrictMap(path) as m:
+            m.check_readable()
+            outlines[role] = shape(m.outline())
+    ref = outlines["reference"]
+    shares = {}
+    for role, o in outlines.items():
+        if role != "reference":
+            shares[role] = _share(o, ref)
+            if not shares[role]:
+                raise CatalogError(f"the {role} map {Path(maps[role]).name} does not overlap the reference map "
+                                   f"{Path(maps['reference']).name}: give two maps of the same place")
+    if geometry is not None:
+        shares["polygon"] = _share(shape(geometry), ref)
+        if not shares["polygon"]:
+            raise CatalogError("the district's polygon lies off the reference map: give one over the map")
+    return shares
 
 
 def check_slug(slug: str) -> str:
@@ -181,6 +222,7 @@ class DistrictCatalog:
     # -- districts ------------------------------------------------------------
     def _add(self, t: DistrictTemplate, geometry: dict | None = None) -> pystac.Item:
         check_slug(t.slug)
+        check_label(t.name, "district name")
         if next(self.stac.get_items(t.slug), None) is not None:
             raise CatalogExists(f"district {t.slug!r} is already in the catalog")
         geom = geometry or mapping(box(*t.bbox))
@@ -224,14 +266,11 @@ class DistrictCatalog:
         check_slug(slug)
         if "reference" not in maps:
             raise CatalogError("a district from local maps needs a reference map")
+        local_maps_overlap(maps, geometry)  # each map checked before anything is written
         with DistrictMap(maps["reference"]) as ref:
-            outline = ref.outline()
             lat = float(ref.lonlat(ref.width / 2, ref.height / 2)[1])
             zoom = zoom_for_gsd(lat, ref.gsd_m)
-        for role, path in maps.items():
-            if role != "reference":
-                DistrictMap(path).close()  # checked before anything is written
-        geom = geometry or outline
+            geom = geometry or ref.outline()
         t = DistrictTemplate(slug, name, tuple(shape(geom).bounds),
                              {role: f"file:{Path(p).name}" for role, p in maps.items()}, zoom)
         self._add(t, geom)
@@ -278,6 +317,16 @@ class DistrictCatalog:
             )
         return District(slug, p.get("title", slug), item.geometry, tuple(item.bbox), p.get("dus:providers", {}),
                         int(p.get("dus:zoom", 17)), p.get("dus:style"), arts)
+
+    def files(self) -> list[Path]:
+        """Every file the catalog reads: ``catalog.json``, each district's item, and every recorded
+        artefact (maps, patches, stores, models): what no command's output may be."""
+        self._normalize()
+        out = [self.root / "catalog.json"]
+        for item in self.stac.get_items():
+            out.append(Path(item.get_self_href()))
+            out += [a.path for a in self.district(item.id).artefacts.values()]
+        return out + [a.path for a in self.city_artefacts().values()]
 
     def district_dir(self, slug: str) -> Path:
         d = self.root / check_slug(slug)

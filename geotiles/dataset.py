@@ -13,7 +13,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .errors import InvalidParameter, PatchFileError
+from .errors import InvalidParameter, PatchFileError, first_line
 
 _FIELDS = ("row", "col", "x", "y", "cx", "cy", "lon", "lat", "source", "split")
 
@@ -56,6 +56,9 @@ class PatchDataset:
                     fields[fi] = {k: h5[k][:] for k in _FIELDS}
             except (OSError, KeyError) as exc:
                 raise PatchFileError(f"{p} is not a patch file (make one with dus patches): {exc}") from exc
+            if len(labels) and (labels.min() < 0 or labels.max() >= len(file_names)):
+                raise PatchFileError(f"{p} is damaged: labels run from {labels.min()} to {labels.max()} for "
+                                     f"{len(file_names)} district names; rebuild it with dus patches")
             names += [n for n in file_names if n not in names]
             rows = np.arange(len(labels)) if want[split] is None else np.nonzero(sides == want[split])[0]
             index += [(fi, int(r), file_names[labels[r]]) for r in rows]
@@ -89,9 +92,14 @@ class PatchDataset:
         return self._files[fi]
 
     def image(self, i: int) -> np.ndarray:
-        """The (H, W, 3) uint8 patch of sample ``i``, no transform."""
+        """The (H, W, 3) uint8 patch of sample ``i``, no transform; a damaged chunk (its checksum
+        fails) or file is a :class:`PatchFileError`."""
         fi, r, _ = self._index[i]
-        return self._file(fi)["patches"][r]
+        try:
+            return self._file(fi)["patches"][r]
+        except (OSError, KeyError) as exc:
+            raise PatchFileError(f"{self.paths[fi]} is damaged (patch {r}): {first_line(exc)}; rebuild it with "
+                                 "dus patches") from None
 
     def __getitem__(self, i: int) -> dict:
         if not -len(self) <= i < len(self):

@@ -62,6 +62,10 @@ class OutputError(GeotilesError, OSError):
     """An output path that cannot be written (missing folder, existing file)."""
 
 
+class NoSpace(OutputError):
+    """The disk is (or would be) full: nothing was written; the message says where and how much."""
+
+
 class RasterError(GeotilesError, ValueError):
     """A raster that is unreadable, corrupt, or lacks georeferencing."""
 

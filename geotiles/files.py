@@ -8,6 +8,7 @@ an error never leaves a partial file behind.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import math
@@ -20,7 +21,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from .errors import OutputError
+from .errors import NoSpace, OutputError
 
 #: Temporary names: ``.{target name}.{pid}.{random}.part{suffix}``; the pid lets a later run on the
 #: same target tell a dead run's leftovers from a live run's work in progress.
@@ -97,23 +98,61 @@ def check_output_path(output: str | Path, overwrite: bool) -> Path:
     return out
 
 
+def free_bytes(folder: str | Path) -> int:
+    """Bytes free to an unprivileged writer on the file system of ``folder``."""
+    st = os.statvfs(folder)
+    return st.f_bavail * st.f_frsize
+
+
+def check_space(path: str | Path, needed_bytes: int) -> None:
+    """Refuse to start a write of about ``needed_bytes`` into ``path``'s folder when it lacks the room."""
+    folder = Path(path).parent
+    free = free_bytes(folder)
+    if needed_bytes > free:
+        raise NoSpace(f"no space left on {folder}: {Path(path).name} needs about {needed_bytes / 1e6:.1f} MB, "
+                      f"{free / 1e6:.1f} MB are free")
+
+
+def _no_space(exc: BaseException, free: int) -> bool:
+    """Whether ``exc`` is a write that found the disk full: OSError ENOSPC, or a library's wrapping
+    of it anywhere in its chain, or a write error while under 1 MiB was ``free`` (GDAL says only
+    "Write failed")."""
+    e: BaseException | None = exc
+    while e is not None:
+        if getattr(e, "errno", None) == errno.ENOSPC or "No space left on device" in str(e):
+            return True
+        e = e.__cause__ or e.__context__
+    return isinstance(exc, (OSError, RuntimeError)) and free < 1 << 20
+
+
 @contextmanager
-def atomic_output(path: str | Path, suffix: str | None = None) -> Iterator[Path]:
+def atomic_output(path: str | Path, suffix: str | None = None, needed_bytes: int | None = None) -> Iterator[Path]:
     """Yield a fresh temporary path beside ``path``; rename it to ``path`` when the block ends.
 
     The temporary name keeps ``path``'s extension (or ``suffix``), so writers that pick a
     format from the extension (matplotlib, OpenCV, GDAL) still do. If the block raises,
     the temporary file is removed and ``path`` is left as it was. The folder is created
-    if missing.
+    if missing. ``needed_bytes`` (an estimate of the output's size) is checked against the free
+    space first; a disk that fills up during the write is a :class:`~geotiles.errors.NoSpace`.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    if needed_bytes is not None:
+        check_space(path, needed_bytes)
     tmp = temp_path(path, suffix)
     try:
         yield tmp
         if tmp.exists():
             os.chmod(tmp, default_mode())  # writers that replace the file (h5py, GDAL) reset it
         os.replace(tmp, path)
+    except BaseException as exc:
+        free = free_bytes(path.parent)
+        if tmp.is_file():
+            os.truncate(tmp, 0)  # its room back now, even while a library still holds it open
+        if _no_space(exc, free):
+            raise NoSpace(f"no space left on {path.parent} while writing {path.name}: free some space, or write "
+                          "elsewhere; nothing was written") from None
+        raise
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -128,6 +167,12 @@ def temp_folder(path: str | Path) -> Iterator[Path]:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+def printable(path: str | Path) -> str:
+    """A path as text that prints and encodes anywhere: bytes of a name that is not UTF-8 (Python's
+    surrogate escapes) written as ``\\xff``."""
+    return str(path).encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+
+
 def same_file(a: str | Path, b: str | Path) -> bool:
     """Whether two paths name the same existing file (links and relative paths included)."""
     try:
@@ -136,11 +181,20 @@ def same_file(a: str | Path, b: str | Path) -> bool:
         return False
 
 
-def check_not_input(output: str | Path, inputs: Iterable[str | Path]) -> None:
-    """Refuse an output that is one of the inputs (``-o INPUT --overwrite`` would destroy it)."""
-    for i in inputs:
-        if i is not None and (same_file(output, i) or Path(output).resolve() == Path(i).resolve()):
-            raise OutputError(f"output {output} is also an input: write it somewhere else")
+def check_not_input(outputs: str | Path | Iterable[str | Path], inputs: Iterable[str | Path | None]) -> None:
+    """Refuse any output that is one of the inputs, or lies inside an input folder (a folder the
+    command reads whole, such as a flight's frames): ``-o INPUT --overwrite`` would destroy it.
+
+    The one rule every command uses for its outputs; ``inputs`` must name what the command reads
+    implicitly too (a flight's ``cameras.csv`` and ``poses.geojson``, a catalog's files)."""
+    outs = [outputs] if isinstance(outputs, (str, Path)) else list(outputs)
+    ins = [Path(i) for i in inputs if i is not None]
+    for out in outs:
+        o = Path(out).resolve()
+        for i in ins:
+            r = i.resolve()
+            if same_file(out, i) or o == r or (i.is_dir() and r in o.parents):
+                raise OutputError(f"output {out} is also an input ({i}): write it somewhere else")
 
 
 def check_output_dir(out_dir: str | Path, overwrite: bool) -> Path:

@@ -1,8 +1,10 @@
-"""Tile image decoding: the type is sniffed from the bytes, never from the URL's extension."""
+"""Image decoding: tiles (the type sniffed from the bytes, never from the URL's extension), and
+the one limit on an image's size that every reader checks from the header before any pixel."""
 
 from __future__ import annotations
 
 import io
+import os
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +21,51 @@ _SIGNATURES = (
     (b"II*\x00", "tiff"),
     (b"MM\x00*", "tiff"),
 )
+
+
+#: The most pixels (width x height) any image or map may declare: more is refused from its
+#: header, before a pixel is read (a sparse GeoTIFF or a PNG that claims 50000 x 50000 px would
+#: otherwise exhaust the memory). ``DUS_MAX_PIXELS`` sets it (the largest paper district,
+#: Sheikh Zayed City at zoom 17, is 35 million).
+DEFAULT_MAX_PIXELS = 1 << 30
+
+
+def max_pixels() -> int:
+    """The limit in force: ``$DUS_MAX_PIXELS`` if set (a positive whole number), else the default."""
+    v = os.environ.get("DUS_MAX_PIXELS")
+    try:
+        n = int(v) if v else DEFAULT_MAX_PIXELS
+    except ValueError:
+        raise RasterError(f"DUS_MAX_PIXELS must be a whole number of pixels, got {v!r}") from None
+    if n < 1:
+        raise RasterError(f"DUS_MAX_PIXELS must be positive, got {n}")
+    return n
+
+
+def check_size(width: int, height: int, what: str) -> None:
+    """Refuse an image whose header declares more than :func:`max_pixels` pixels."""
+    limit = max_pixels()
+    if width * height > limit:
+        raise RasterError(f"{what} declares {width} x {height} px ({width * height / 1e6:.0f} Mpx), more than the "
+                          f"limit of {limit / 1e6:.0f} Mpx (set DUS_MAX_PIXELS to raise it)")
+
+
+def image_header_size(path: str | Path) -> tuple[int, int]:
+    """(width, height) of an image file from its header alone (nothing decoded), checked against
+    :func:`max_pixels`; an unreadable header is a :class:`RasterError`."""
+    import warnings
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # the limit is check_size's
+            with Image.open(path) as img:
+                w, h = img.size
+    except Image.DecompressionBombError as exc:
+        raise RasterError(f"{path} declares too many pixels to decode safely: {exc}") from None
+    except (OSError, SyntaxError, ValueError) as exc:
+        raise RasterError(f"cannot read {Path(path).name} as an image: {exc}") from None
+    check_size(w, h, str(path))
+    return w, h
 
 
 def sniff(data: bytes) -> str | None:

@@ -289,7 +289,10 @@ def _finish(plan: FetchPlan, summary: FetchSummary, mosaic: Callable[[Path], Non
     """Write the plan's output atomically: ``mosaic(path)`` writes the EPSG:3857 mosaic (and counts
     into ``summary``), then failures are checked and the mosaic warped and made a COG as asked."""
     warp = plan.crs is not None and plan.crs != WEB_MERCATOR
-    with rasterio.Env(**WRITE_ENV), atomic_output(plan.output) as final, temp_folder(plan.output) as scratch:
+    # RGB and the mask, at least: a compressed map may take a quarter, a warp or COG twice it
+    least = plan.width * plan.height * 4 // (1 if plan.compress == "none" else 4)
+    with rasterio.Env(**WRITE_ENV), atomic_output(plan.output, needed_bytes=least) as final, \
+            temp_folder(plan.output) as scratch:
         last = final if not (warp or plan.cog) else Path(scratch) / "mosaic.tif"
         mosaic(last)
         _check_failures(summary, plan.max_missing)
@@ -376,12 +379,19 @@ def merge_bands(plan: FetchPlan, bands: list[tuple[int, int]], parts: list[Path]
 
 
 def _check_failures(summary: FetchSummary, max_missing: float) -> None:
+    """Refuse to write a map whose failed tiles are more than ``max_missing`` of all, or (unless
+    ``max_missing`` is 1, ``--allow-missing``) a map with no tile of data at all: every tile
+    missing (404, 204, empty) or failed is a wrong area, zoom or provider, not a map."""
     failed, total = summary.tiles_failed, summary.tiles_requested
     if failed and failed > max_missing * total:
         why = summary.errors[0] if summary.errors else "unknown"
         raise TilesFailed(
             f"{failed} of {total} tiles failed after the retries (first: {why}); the output was not written: "
             "retry later, raise --retries, or accept gaps with --allow-missing / --max-missing FRACTION")
+    if summary.tiles_fetched + summary.tiles_cached == 0 and max_missing < 1.0:
+        raise TilesFailed(
+            f"none of the {total} tiles holds data ({summary.tiles_missing} missing, {failed} failed): the output "
+            "was not written (check the area, zoom and provider; --allow-missing writes an empty map)")
 
 
 def _area_in_mercator(area: BaseGeometry) -> BaseGeometry:

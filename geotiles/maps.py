@@ -43,7 +43,9 @@ from rasterio.enums import MaskFlags, Resampling
 from rasterio.windows import Window
 
 from .errors import RasterError, first_line
+from .files import printable
 from .geodesy import from_lonlat, pixel_gsd_m, polygon, to_lonlat
+from .imaging import check_size
 
 #: How a GeoTIFF marks its invalid pixels.
 MASK_KINDS = ("none", "nodata", "alpha", "internal")
@@ -138,6 +140,9 @@ class DistrictMap:
             raise RasterError(f"no such map: {self.path}")
         try:
             ds = rasterio.open(self.path)
+        except UnicodeEncodeError:  # GDAL takes UTF-8 names only
+            raise RasterError(f"{printable(self.path)}: the file name is not UTF-8, which GDAL cannot open: rename "
+                              "it") from None
         except rasterio.errors.RasterioIOError as exc:
             raise RasterError(f"cannot read {self.path} as a raster (corrupt or not a GeoTIFF): "
                               f"{first_line(exc)}") from exc
@@ -150,6 +155,11 @@ class DistrictMap:
         if ds.width < 2 or ds.height < 2:
             ds.close()
             raise RasterError(f"{self.path} is {ds.width}x{ds.height} px: too small to be a map")
+        try:
+            check_size(ds.width, ds.height, str(self.path))
+        except RasterError:
+            ds.close()
+            raise
         self.dtype: str = ds.dtypes[0]
         if self.dtype != "uint8" and self.dtype not in _INT_TYPES + _FLOAT_TYPES:
             ds.close()
@@ -245,6 +255,17 @@ class DistrictMap:
     def gsd_m(self) -> float:
         """True ground metres per pixel at the map's centre (geodesic, WGS84)."""
         return self.georef.gsd_m(self.width / 2, self.height / 2)
+
+    def check_readable(self) -> None:
+        """Decode the map's first and last blocks: a truncated or damaged file fails here, at once,
+        not stages later (a :class:`RasterError`)."""
+        bw, bh = self._ds.block_shapes[0][1], self._ds.block_shapes[0][0]
+        w, h = min(bw, self.width), min(bh, self.height)
+        for col, row in ((0, 0), (self.width - w, self.height - h)):
+            try:
+                self._ds.read(1, window=rasterio.windows.Window(col, row, w, h))
+            except rasterio.errors.RasterioError as exc:
+                raise RasterError(f"{printable(self.path)} is truncated or damaged: {first_line(exc)}") from None
 
     def outline(self, points_per_side: int = 8) -> dict:
         """The map's extent as a GeoJSON Polygon (lon/lat), edges densified."""

@@ -42,6 +42,7 @@ import numpy as np
 from . import __version__
 from .errors import InvalidParameter, RasterError
 from .files import atomic_output, check_output_path, sha256_file
+from .hdf5 import checked_dataset, hdf5_writer
 from .maps import DistrictMap
 from .samplers import MIN_WINDOW_PX, BalancedSampler, JitteredSampler
 
@@ -235,7 +236,9 @@ def write_patches(
     options = PatchOptions(window, window_m, stride, stride_m, balance, jitter, seed, split, split_gap or 0,
                            max_masked, resize)
     with planned(maps, names, options) as plan:
-        with atomic_output(out) as tmp:
+        # every patch uncompressed and its record: an upper bound (LZF only shrinks them)
+        needed = plan.count * (plan.size * plan.size * 3 + 64) + (1 << 20)
+        with atomic_output(out, needed_bytes=needed) as tmp:
             _write_hdf5(plan, tmp, None if parts is None else _read_parts(parts, plan.count))
     per: dict[str, int] = {}
     for m in plan.maps:
@@ -285,10 +288,10 @@ def write_patch_band(maps: Sequence[str | Path], part: str | Path, band: tuple[i
     with planned(maps, names, options) as plan:
         if not 0 <= k0 <= k1 <= plan.count:
             raise InvalidParameter(f"patches {band} are outside the request's 0-{plan.count}")
-        with atomic_output(part) as tmp, h5py.File(tmp, "w") as h5:
+        with atomic_output(part) as tmp, hdf5_writer(tmp) as h5:
             size = plan.size
-            pd = h5.create_dataset("patches", (k1 - k0, size, size, 3), np.uint8, chunks=(1, size, size, 3),
-                                   compression="lzf")
+            pd = checked_dataset(h5, "patches", shape=(k1 - k0, size, size, 3), dtype=np.uint8,
+                                 chunks=(1, size, size, 3), compression="lzf")
             k = 0
             for mw in plan.maps:  # only the maps and windows that the band covers are read
                 n = len(mw.positions)
@@ -324,9 +327,10 @@ def _write_hdf5(plan: PatchPlan, path: Path, images: Iterator[np.ndarray] | None
     new HDF5 file at ``path``."""
     n, size, win, o = plan.count, plan.size, plan.window, plan.options
     names = plan.district_names
-    with h5py.File(path, "w") as h5:
-        pd = h5.create_dataset("patches", (n, size, size, 3), np.uint8, chunks=(1, size, size, 3), compression="lzf")
-        cols = {k: h5.create_dataset(k, (n,), t) for k, t in _COLUMNS}
+    with hdf5_writer(path) as h5:
+        pd = checked_dataset(h5, "patches", shape=(n, size, size, 3), dtype=np.uint8, chunks=(1, size, size, 3),
+                             compression="lzf")
+        cols = {k: checked_dataset(h5, k, shape=(n,), dtype=t) for k, t in _COLUMNS}
         k = 0
         for i, mw in enumerate(plan.maps):
             m, pos = mw.map, mw.positions

@@ -30,18 +30,24 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from geotiles.errors import InvalidParameter
 from geotiles.files import atomic_output, check_output_path
+from geotiles.hdf5 import checked_dataset, hdf5_writer
 from geotiles.maps import DistrictMap
 
 from .backbones import Backbone
 from .descriptors import CompactCodec
 from .errors import StoreError
 from .features import Grid, dense_feature_maps, image_features, window_cells
-from .featurestore import CODEC_SAMPLE, DenseWindowFeatures, StoreOptions, check_file_backbone, read_hdf5
+from .featurestore import (
+    CODEC_SAMPLE,
+    DenseWindowFeatures,
+    StoreOptions,
+    check_file_backbone,
+    read_hdf5,
+)
 from .registry import DEFAULT_TAP
 from .views import to_network
 
@@ -173,15 +179,16 @@ def build_city_index(maps: Sequence[CityMap], output: str | Path, backbone: Back
     lon, lat = (np.concatenate(v) for v in zip(*centres))
     import faiss
 
-    with atomic_output(out) as tmp, h5py.File(tmp, "w") as h5:
-        h5["descriptors"] = codes
-        h5["district"] = np.repeat(np.arange(len(maps), dtype=np.int16), counts)
-        h5["cells"] = np.concatenate(cells).astype(np.int32)
-        h5["lon"], h5["lat"] = lon, lat
+    with atomic_output(out) as tmp, hdf5_writer(tmp) as h5:
+        checked_dataset(h5, "descriptors", codes)
+        checked_dataset(h5, "district", np.repeat(np.arange(len(maps), dtype=np.int16), counts))
+        checked_dataset(h5, "cells", np.concatenate(cells).astype(np.int32))
+        checked_dataset(h5, "lon", lon)
+        checked_dataset(h5, "lat", lat)
         grp = h5.create_group("codec")
         for k, v in codec.to_arrays().items():
-            grp[k] = v
-        h5["faiss"] = faiss.serialize_index(index)
+            checked_dataset(grp, k, v)
+        checked_dataset(h5, "faiss", faiss.serialize_index(index))
         h5.attrs.update({
             "format": FORMAT, "version": VERSION, "districts": [m.district for m in maps],
             "maps": [str(Path(m.path).resolve()) for m in maps],

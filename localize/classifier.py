@@ -13,6 +13,7 @@ import copy
 import dataclasses
 import hashlib
 import json
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +31,10 @@ from .errors import ModelError, QueryError
 
 def relabel(y: np.ndarray, names: Sequence[str], classes: Sequence[str]) -> np.ndarray:
     """Labels ``y`` indexing ``names`` as indices into ``classes`` (districts matched by name)."""
+    other = [n for n in names if n not in classes]
+    if other:
+        raise ModelError(f"districts {other} are not among the model's {list(classes)}: train and validate on "
+                         "patch files of the same districts")
     return np.array([list(classes).index(n) for n in names], np.int64)[y]
 
 
@@ -49,7 +54,7 @@ def _load_cache(path: Path, source: str) -> np.ndarray | None:
     try:
         with np.load(path) as z:
             return z["feats"] if str(z["source"]) == source else None
-    except (OSError, ValueError, KeyError, EOFError):
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):  # damaged: computed again, replaced
         return None
 
 
@@ -237,16 +242,28 @@ def train_classifier(backbone: Backbone, train: str | Path | Sequence[str | Path
     tap = tap or backbone.default_tap
     if fine_tune and (backbone.name != "vgg16" or tap not in ("block5_pool", "layer18")):
         raise ModelError("--fine-tune retrains VGG16's last conv block: use --backbone vgg16 with the block5_pool tap")
-    has_split, windows, ground = False, set(), []
+    has_split, windows, ground, names = False, set(), [], set()
+    vals = [] if val is None else [Path(val)] if isinstance(val, (str, Path)) else [Path(v) for v in val]
+    for f in vals:  # checked before any feature is computed (and cached beside the files)
+        try:
+            with h5py.File(f, "r") as h5:
+                names |= {str(n) for n in h5.attrs["district_names"]}
+        except (OSError, KeyError, ValueError) as exc:
+            raise PatchFileError(f"{f} is not a patch file (make one with dus patches): {first_line(exc)}") from None
+    train_names: set[str] = set()
     for f in files:
         try:
             with h5py.File(f, "r") as h5:
+                train_names |= {str(n) for n in h5.attrs["district_names"]}
                 has_split |= bool((h5["split"][:] == 1).any())
                 windows.add(int(h5.attrs["window_px"]))
                 old = h5.attrs.get("ground_m_per_px", [])  # patch files before gsd_m
                 ground += [float(g) for g in np.atleast_1d(h5.attrs.get("gsd_m", old))]
         except (OSError, KeyError, ValueError) as exc:
             raise PatchFileError(f"{f} is not a patch file (make one with dus patches): {first_line(exc)}") from None
+    if names - train_names:
+        raise ModelError(f"districts {sorted(names - train_names)} are not among the model's {sorted(train_names)}: "
+                         "train and validate on patch files of the same districts")
     if len(windows) > 1:
         raise ModelError(f"training files have different window sizes {sorted(windows)}: one model per window size")
     window = windows.pop()

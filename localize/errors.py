@@ -42,3 +42,11 @@ class FlightError(LocalizeError, ValueError):
 
 class MissingRole(UnknownBackbone):
     """A backbone without a role a stage needs (the refinement's maps); the message names the role."""
+
+
+class IncompleteBatch(QueryError):
+    """Some images of a batch could not be localized; the others were, and each failure's reason is recorded."""
+
+
+class EmptyEvaluation(QueryError):
+    """An evaluation in which no query could be evaluated (every window refused); the message says why."""

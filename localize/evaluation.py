@@ -20,12 +20,13 @@ import numpy as np
 from affine import Affine
 from rasterio.windows import Window
 
+from geotiles.errors import first_line
 from geotiles.geodesy import feature_collection, geodesic_m
 from geotiles.maps import DistrictMap, Georef
 from geotiles.samplers import RandomSampler
 
 from .backbones import Backbone
-from .errors import QueryError
+from .errors import EmptyEvaluation, QueryError
 from .featurestore import FeatureStore
 from .locate import Locator
 from .queries import QueryImage
@@ -151,13 +152,17 @@ class DistrictErrors:
     queries: list[dict] = field(default_factory=list)
     features: list[dict] = field(default_factory=list)
     seconds: list[float] = field(default_factory=list)
+    asked: int = 0  # query windows asked for
+    refused: list[str] = field(default_factory=list)  # why each query that was not evaluated was not
 
     def extend(self, other: DistrictErrors) -> None:
-        for f in ("retrieval", "refined", "upper_left", "district_ok", "queries", "features", "seconds"):
+        for f in ("retrieval", "refined", "upper_left", "district_ok", "queries", "features", "seconds", "refused"):
             getattr(self, f).extend(getattr(other, f))
+        self.asked += other.asked
 
     def row(self, store: FeatureStore | None, refine: bool) -> dict:
-        row = {"retrieval": summarize(self.retrieval),
+        row = {"asked": self.asked, "evaluated": len(self.queries), "refused": self.refused[:10],
+               "retrieval": summarize(self.retrieval),
                "district_accuracy": float(np.mean(self.district_ok)) if self.district_ok else None}
         if self.upper_left:
             row["upper_left_error_m"] = summarize(self.upper_left)
@@ -175,12 +180,21 @@ class DistrictErrors:
 def _evaluate_district(loc: Locator, store: FeatureStore, query_map: str | Path, *, per_district: int, seed: int,
                        refine: bool, protocol: Protocol) -> DistrictErrors:
     """Localize one district's query windows against ``loc``."""
-    errs = DistrictErrors()
-    for pq in query_windows(query_map, store.grid.window_px, per_district, seed, protocol=protocol):
+    errs = DistrictErrors(asked=per_district)
+    cut = list(query_windows(query_map, store.grid.window_px, per_district, seed, protocol=protocol))
+    if len(cut) < per_district:
+        side = store.grid.window_px * (2 if protocol.rotate != "none" else math.sqrt(2) if protocol.wide else 1)
+        errs.refused += [f"{query_map}: only {len(cut)} fully valid windows of {side:.0f} px to cut"] * (
+            per_district - len(cut))
+    for pq in cut:
         q = pq.image
         t0 = time.perf_counter()
-        cands = loc.locate(q.rgb, pq.told_gsd_m, pq.told_heading_deg, heading_tolerance_deg=pq.heading_tolerance_deg,
-                           scale_tolerance=pq.scale_tolerance)
+        try:
+            cands = loc.locate(q.rgb, pq.told_gsd_m, pq.told_heading_deg,
+                               heading_tolerance_deg=pq.heading_tolerance_deg, scale_tolerance=pq.scale_tolerance)
+        except QueryError as exc:
+            errs.refused.append(f"{q.name}: {first_line(exc)}")
+            continue
         errs.seconds.append(time.perf_counter() - t0)
         best, top = cands[0], max(cands, key=lambda c: c.score)  # refined winner, retrieval's own
         tlon, tlat = q.centre_lonlat()
@@ -245,6 +259,10 @@ def evaluate_retrieval(pairs: Sequence[tuple[str | Path, str | Path]], backbone:
         if shared is not None:
             shared.close()
     res["all"] = everything.row(None, refine)
+    if not everything.queries:
+        why = everything.refused[0] if everything.refused else "no query window"
+        raise EmptyEvaluation(f"no query could be evaluated ({everything.asked} asked; first: {why}): use a "
+                              "larger query map, a smaller --window store, or --rotate none")
     res["queries"] = everything.queries
     res["seconds_per_query"] = float(np.mean(everything.seconds)) if everything.seconds else None
     res["store"] = {k: getattr(stores[0].meta, k) for k in ("tap", "window_px", "stride_px", "descriptor", "mode")}

@@ -20,7 +20,12 @@ def markdown_table(res: dict, title: str) -> str:
     head = "| district | mean (m) | median (m) | p90 (m) | recall 10 / 25 / 100 m |"
     if refined:
         head += " refined mean | refined median | refined p90 | refined recall 10 / 25 / 100 m |"
-    lines = [f"### {title}", "", head, "|" + "---|" * (head.count("|") - 1)]
+    lines = [f"### {title}", ""]
+    a = res["all"]
+    if a.get("evaluated", 0) < a.get("asked", 0):
+        lines += [f"{a['evaluated']} of {a['asked']} queries evaluated (the others refused; first: "
+                  f"{a['refused'][0]}).", ""]
+    lines += [head, "|" + "---|" * (head.count("|") - 1)]
 
     def cells(s: dict) -> str:
         if not s.get("count"):

@@ -39,8 +39,10 @@ from affine import Affine
 
 from geotiles.errors import InvalidParameter, first_line
 from geotiles.files import atomic_output, check_output_path
+from geotiles.hdf5 import checked_dataset, hdf5_writer
 from geotiles.maps import DistrictMap, Georef
 from geotiles.samplers import MIN_WINDOW_PX
+from geotiles.text import check_label
 
 from .backbones import Backbone, check_compatible
 from .descriptors import CompactCodec, box_pool, flat, pool_grid
@@ -56,7 +58,14 @@ from .features import (
     window_cells,
 )
 from .refine import ReferenceMap, RefineCodec
-from .registry import DEFAULT_TAP, DESCRIPTORS, FAISS_KINDS, REFINE_ROLE, STORE_MODES, TAP_STRIDE
+from .registry import (
+    DEFAULT_TAP,
+    DESCRIPTORS,
+    FAISS_KINDS,
+    REFINE_ROLE,
+    STORE_MODES,
+    TAP_STRIDE,
+)
 from .storemeta import FORMAT, StoreMeta
 from .structure import StructureMap, describe_map
 
@@ -208,6 +217,8 @@ def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, op
     t0 = time.perf_counter()
     o = options or StoreOptions()
     o.check()
+    if district is not None:
+        check_label(district, "district name")
     out = check_output_path(output, overwrite)
     g = o.grid_for(backbone)
     stride_cells = max(1, round(o.stride_px / g.cell_map_px))
@@ -238,7 +249,7 @@ def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, op
                          structure_cell_px=structure.cell_px, faiss=o.faiss_index)
         content = StoreContent(source, cells, codec, fitted, o, meta, np.stack([cx, cy, lon, lat]), refine,
                                structure)
-        with atomic_output(out) as tmp:
+        with atomic_output(out, needed_bytes=_store_bytes(content)) as tmp:
             dims_out, itemsize = _write_store(tmp, content, t0, progress)
     return StoreSummary(out, len(cells), dims_out, dims_out * itemsize, time.perf_counter() - t0,
                         stride_cells * g.cell_map_px)
@@ -310,6 +321,27 @@ class StoreContent:
     structure: StructureMap | None = None
 
 
+def _store_bytes(c: StoreContent) -> int:
+    """About how many bytes the store of ``c`` takes, chunks rounded up (checked against the free
+    space before writing)."""
+    def padded(n: int, chunk: int) -> int:
+        return -(-n // chunk) * chunk
+
+    n = len(c.cells)
+    dims = c.options.dims if c.codec is not None else 512 * c.options.grid ** 2
+    size = n * (dims * (2 if c.codec is not None else 4) + 48) + (1 << 20)
+    if c.codec is not None:
+        size += sum(v.nbytes for v in c.codec.to_arrays().values())
+    if c.refine is not None:
+        d, rows, cols = c.refine[1].shape
+        size += d * padded(rows, 32) * padded(cols, 32) * 2 + c.refine[3].nbytes
+        size += sum(v.nbytes for v in c.refine[0].to_arrays().values())
+    if c.structure is not None:
+        rows, cols = c.structure.field.shape
+        size += padded(rows, 256) * padded(cols, 256) * 4 + rows * cols
+    return int(size * 1.05)
+
+
 def _encode_refinement(fmap: np.ndarray, g: Grid, m: DistrictMap, tap: str,
                        band: int = 64) -> tuple[RefineCodec, np.ndarray, float, np.ndarray]:
     """The refinement codec learnt on a seeded sample of the map's ``tap`` cells, the map encoded
@@ -343,10 +375,11 @@ def _write_store(path: Path, c: StoreContent, t0: float, progress: Progress | No
     """Write every window's descriptor and record to a new HDF5 store; returns (dims, bytes per value)."""
     source, codec, fitted, meta = c.source, c.codec, c.fitted, c.meta
     n, b = len(c.cells), source.batch
-    with h5py.File(path, "w") as h5:
+    with hdf5_writer(path) as h5:
         dims = codec.dims if codec else int(np.prod(source.maps(np.arange(1)).shape[1:]))
         dt = np.float16 if codec else np.float32
-        dset = h5.create_dataset("descriptors", (n, dims), dt, chunks=(min(n, max(1, 2 ** 20 // dims)), dims))
+        dset = checked_dataset(h5, "descriptors", shape=(n, dims), dtype=dt,
+                               chunks=(min(n, max(1, 2 ** 20 // dims)), dims))
         for i in range(0, n, b):
             idx = np.arange(i, min(i + b, n))
             if codec is None:
@@ -357,29 +390,30 @@ def _write_store(path: Path, c: StoreContent, t0: float, progress: Progress | No
                 dset[i:idx[-1] + 1] = np.stack([fitted[j] if j in fitted else codes[j] for j in idx.tolist()])
             if progress:
                 progress("descriptors", idx[-1] + 1, n)
-        h5["cells"] = c.cells.astype(np.int32)
-        h5["x"], h5["y"], h5["lon"], h5["lat"] = c.centres
+        checked_dataset(h5, "cells", c.cells.astype(np.int32))
+        for name, values in zip(("x", "y", "lon", "lat"), c.centres):
+            checked_dataset(h5, name, values)
         if codec:
             grp = h5.create_group("codec")
             for k, v in codec.to_arrays().items():
-                grp[k] = v
+                checked_dataset(grp, k, v)
         if c.refine is not None:
             grp = h5.create_group("refine")
             cells = c.refine[1]
-            grp.create_dataset("cells", data=cells, chunks=(cells.shape[0], min(32, cells.shape[1]),
-                                                            min(32, cells.shape[2])))
-            grp["valid"] = c.refine[3]
+            checked_dataset(grp, "cells", cells, chunks=(cells.shape[0], min(32, cells.shape[1]), min(32, cells.shape[2])))
+            checked_dataset(grp, "valid", c.refine[3])
             for k, v in c.refine[0].to_arrays().items():
-                grp[k] = v
+                checked_dataset(grp, k, v)
         if c.structure is not None:
             grp = h5.create_group("structure")
             f = c.structure.field
             chunks = (min(256, f.shape[0]), min(256, f.shape[1]))
-            grp.create_dataset("re", data=f.real.astype(np.float16), chunks=chunks)
-            grp.create_dataset("im", data=f.imag.astype(np.float16), chunks=chunks)
-            grp["valid"] = np.round(c.structure.valid * 255).astype(np.uint8)
+            checked_dataset(grp, "re", f.real.astype(np.float16), chunks=chunks)
+            checked_dataset(grp, "im", f.imag.astype(np.float16), chunks=chunks)
+            checked_dataset(grp, "valid", np.round(c.structure.valid * 255).astype(np.uint8))
         if c.options.faiss_index:
-            h5["faiss"] = faiss_index_bytes(dset[:].astype(np.float32), c.options.faiss_index, codec is not None)
+            checked_dataset(h5, "faiss", faiss_index_bytes(dset[:].astype(np.float32), c.options.faiss_index,
+                                                             codec is not None))
         h5.attrs.update(replace(meta, seconds=time.perf_counter() - t0).to_attrs())
     return dims, np.dtype(dt).itemsize
 

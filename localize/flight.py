@@ -28,6 +28,8 @@ import io
 import itertools
 import json
 import math
+import os
+import re
 import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -39,6 +41,7 @@ import numpy as np
 from geotiles.files import atomic_write_text, dumps_json, temp_path
 from geotiles.geodesy import GEOD, feature_collection, from_lonlat, point_feature
 from geotiles.maps import DistrictMap
+from geotiles.quantities import check_quantity
 
 from .errors import FlightError
 
@@ -62,10 +65,8 @@ class Camera:
     size_px: int = FRAME_PX
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.altitude_m) and self.altitude_m > 0):
-            raise FlightError(f"altitude must be a positive number of metres, got {self.altitude_m}")
-        if not (math.isfinite(self.fov_deg) and 0 < self.fov_deg < 170):
-            raise FlightError(f"field of view must lie in (0, 170) degrees, got {self.fov_deg}")
+        check_quantity("altitude_m", self.altitude_m, error=FlightError)
+        check_quantity("fov_deg", self.fov_deg, error=FlightError)
         if not 64 <= self.size_px <= 4096:
             raise FlightError(f"frame size must lie in [64, 4096] px, got {self.size_px}")
 
@@ -230,10 +231,12 @@ class FlightPlan:
         object.__setattr__(self, "path", tuple(check_path(self.path)))
         if not 2 <= self.frames <= 100_000:
             raise FlightError(f"a flight needs 2 to 100000 frames, got {self.frames}")
-        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
-            raise FlightError(f"frame rate must be a positive number of Hz, got {self.rate_hz}")
-        if self.speed_mps is not None and not (math.isfinite(self.speed_mps) and self.speed_mps > 0):
-            raise FlightError(f"speed must be a positive number of m/s, got {self.speed_mps}")
+        check_quantity("rate_hz", self.rate_hz, error=FlightError)
+        if self.speed_mps is not None:
+            check_quantity("speed_mps", self.speed_mps, error=FlightError)
+        check_quantity("tilt_deg", self.faults.tilt_deg, "the camera's ", error=FlightError)
+        if not 0 <= self.seed < 2 ** 63:
+            raise FlightError(f"seed must be a whole number from 0 to 2**63 - 1, got {self.seed}")
 
     @property
     def speed(self) -> float:
@@ -409,11 +412,13 @@ def fly(plan: FlightPlan, maps: dict[str, DistrictMap], out_dir: str | Path, *, 
     A path that passes over no district map is refused before anything is written.
     """
     out = Path(out_dir)
+    if out.is_symlink():
+        raise FlightError(f"{out} is a symbolic link: give the folder it points to, or another")
     if out.exists():
-        if not overwrite:
-            raise FlightError(f"{out} exists (use --overwrite to replace a flight folder)")
-        if not out.is_dir() or (any(out.iterdir()) and not (out / FLIGHT_FILE).is_file()):
-            raise FlightError(f"{out} is not a flight folder: refusing to replace it")
+        if not out.is_dir():
+            raise FlightError(f"{out} is a file, not a folder")
+        if any(out.iterdir()) and not overwrite:
+            raise FlightError(f"{out} exists and is not empty (use --overwrite to replace a flight's files there)")
     if not out.parent.is_dir():
         raise FlightError(f"parent folder does not exist: {out.parent}")
     renderer = FrameRenderer(maps, plan.camera)
@@ -441,15 +446,34 @@ def fly(plan: FlightPlan, maps: dict[str, DistrictMap], out_dir: str | Path, *, 
                "rate_hz": plan.rate_hz, "camera": asdict(plan.camera), "faults": asdict(plan.faults),
                "seed": plan.seed, "length_m": path_length_m(plan.path)}
         atomic_write_text(tmp / FLIGHT_FILE, dumps_json(doc, indent=2) + "\n")
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-    except BaseException:
+        _move_in(tmp, out)
+    finally:
         shutil.rmtree(tmp, ignore_errors=True)
-        raise
     names = sorted({p.district for p in poses if p.district})
     return FlightSummary(out, len(poses), int(covered), min(plan.speed * poses[-1].time_s, path_length_m(plan.path)),
                          poses[-1].time_s, names)
+
+
+#: A frame's name in a flight folder (``frames/000012.png``): the files a flight owns there.
+FRAME_NAME = re.compile(r"\d{6}\.png")
+
+
+def _move_in(tmp: Path, out: Path) -> None:
+    """Put a rendered flight (``tmp``) in place: as ``out`` when there is none, else file by file,
+    each replacing only the flight's own file of that name (its frames, tables and flight.json);
+    frames of an earlier, longer flight go, and anything else in the folder stays."""
+    if not out.exists():
+        tmp.rename(out)
+        return
+    (out / FRAMES_DIR).mkdir(exist_ok=True)
+    new = {p.name for p in (tmp / FRAMES_DIR).iterdir()}
+    for old in (out / FRAMES_DIR).iterdir():
+        if FRAME_NAME.fullmatch(old.name) and old.name not in new and old.is_file():
+            old.unlink()
+    for name in sorted(new):
+        os.replace(tmp / FRAMES_DIR / name, out / FRAMES_DIR / name)
+    for name in (CAMERAS_FILE, POSES_FILE, FLIGHT_FILE):  # flight.json last: it marks the folder complete
+        os.replace(tmp / name, out / name)
 
 
 def _write_cameras(path: Path, readings: list[Reading]) -> None:
@@ -468,6 +492,13 @@ def _write_poses(path: Path, poses: list[FramePose], plan: FlightPlan) -> None:
                                            "altitude_m": p.altitude_m, "heading_deg": p.heading_deg,
                                            "district": p.district}) for p in poses]
     atomic_write_text(path, dumps_json(feature_collection(feats)) + "\n")
+
+
+def flight_files(root: str | Path) -> list[Path]:
+    """A flight folder's own files: ``cameras.csv``, ``poses.geojson``, ``flight.json`` and the
+    ``frames`` folder (what :func:`fly` writes and tracking reads: no other output may be one)."""
+    root = Path(root)
+    return [root / CAMERAS_FILE, root / POSES_FILE, root / FLIGHT_FILE, root / FRAMES_DIR]
 
 
 @dataclass(frozen=True)
@@ -491,9 +522,9 @@ def read_flight(root: str | Path) -> Flight:
     if not root.is_dir():
         raise FlightError(f"no flight folder at {root}")
     if not table.is_file():
-        raise FlightError(f"{root} holds no {CAMERAS_FILE} (make a flight with: dus fly ... -o {root})")
+        raise FlightError(f"{root} holds no {CAMERAS_FILE} (make a flight with: dus fly ... --out-dir {root})")
     try:
-        with open(table, newline="") as fh:
+        with open(table, newline="", encoding="utf-8-sig") as fh:
             rows = list(csv.DictReader(fh))
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise FlightError(f"cannot read {table}: {exc}") from exc
@@ -509,22 +540,28 @@ def read_flight(root: str | Path) -> Flight:
             raise FlightError(f"{table} line {n}: needs image, time, altitude and fov numbers") from None
         if not image or not (root / image).is_file():
             raise FlightError(f"{table} line {n}: no frame {image!r} in {root}")
-        if not (math.isfinite(t) and math.isfinite(alt) and alt > 0 and math.isfinite(fov) and 0 < fov < 180):
-            raise FlightError(f"{table} line {n}: time, altitude > 0 and fov in (0, 180) must be finite numbers")
+        if not math.isfinite(t):
+            raise FlightError(f"{table} line {n}: time must be a finite number of seconds, got {t}")
+        check_quantity("altitude_m", alt, f"{table} line {n}: ", FlightError)
+        check_quantity("fov_deg", fov, f"{table} line {n}: ", FlightError)
         readings.append(Reading(image, t, head, alt, fov))
     if any(b.time_s <= a.time_s for a, b in itertools.pairwise(readings)):
         raise FlightError(f"{table}: frame times must increase")
     truth = None
     poses = root / POSES_FILE
     if poses.is_file():
-        doc = json.loads(poses.read_text())
         by_image = {}
-        for f in doc.get("features", []):
-            p = f.get("properties") or {}
-            if f.get("geometry", {}).get("type") == "Point" and "image" in p:
-                lon, lat = f["geometry"]["coordinates"][:2]
-                by_image[p["image"]] = FramePose(int(p["frame"]), float(p["time_s"]), float(lon), float(lat),
-                                                 float(p["altitude_m"]), float(p["heading_deg"]), p.get("district"))
+        try:
+            doc = json.loads(poses.read_text())
+            for f in doc.get("features", []):
+                p = f.get("properties") or {}
+                if (f.get("geometry") or {}).get("type") == "Point" and "image" in p:
+                    lon, lat = f["geometry"]["coordinates"][:2]
+                    by_image[p["image"]] = FramePose(int(p["frame"]), float(p["time_s"]), float(lon), float(lat),
+                                                     float(p["altitude_m"]), float(p["heading_deg"]), p.get("district"))
+        except (OSError, UnicodeDecodeError, ValueError, TypeError, KeyError, AttributeError) as exc:
+            raise FlightError(f"{poses} is damaged ({type(exc).__name__}: {exc}): it holds the flight's truth; fly it "
+                              f"again, or move it away to track without errors in metres") from None
         if all(r.image in by_image for r in readings):
             truth = [by_image[r.image] for r in readings]
     return Flight(root, readings, truth)

@@ -27,7 +27,14 @@ from .backbones import Backbone
 from .errors import StoreError
 from .featurestore import FeatureStore
 from .queries import QueryImage
-from .search import Candidate, DistrictSearch, SearchOptions, check_searchable, upper_left, window_inside
+from .search import (
+    Candidate,
+    DistrictSearch,
+    SearchOptions,
+    check_searchable,
+    upper_left,
+    window_inside,
+)
 from .views import Pose, search_poses
 
 
@@ -66,10 +73,13 @@ class Locator:
         return self.options.refine
 
     def reference_map(self, store: FeatureStore) -> DistrictMap | None:
-        """The store's district map, opened once, for the fine stage; None if it is gone."""
+        """The store's district map, opened once, for the fine stage: at the absolute path the store
+        recorded, else (the map and store moved together) the file of that name beside the store;
+        None if neither is there (the fine stage is then skipped)."""
         if store.district not in self._maps:
-            path = Path(store.meta.map)
-            self._maps[store.district] = DistrictMap(path) if path.is_file() else None
+            recorded = Path(store.meta.map)
+            found = next((p for p in (recorded, store.path.parent / recorded.name) if p.is_file()), None)
+            self._maps[store.district] = DistrictMap(found) if found else None
         return self._maps[store.district]
 
     def search(self, store: FeatureStore, image: np.ndarray, gsd_m: float, poses: list[Pose],

@@ -19,7 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
+from geotiles.errors import first_line
 from geotiles.maps import Georef
+from geotiles.quantities import check_quantity
 
 from .errors import QueryError
 
@@ -62,12 +64,9 @@ class CameraReading:
             v = getattr(self, f.name)
             if v is not None and not math.isfinite(v):
                 raise QueryError(f"{source}: {f.name} must be a finite number, got {v}")
-        if self.altitude_m is not None and self.altitude_m <= 0:
-            raise QueryError(f"{source}: altitude must be > 0 m, got {self.altitude_m}")
-        if self.gsd_m is not None and self.gsd_m <= 0:
-            raise QueryError(f"{source}: gsd must be > 0 m, got {self.gsd_m}")
-        if self.fov_deg is not None and not 0 < self.fov_deg < 180:
-            raise QueryError(f"{source}: field of view must lie in (0, 180) degrees, got {self.fov_deg}")
+        for name in ("altitude_m", "fov_deg", "gsd_m"):
+            if getattr(self, name) is not None:
+                check_quantity(name, getattr(self, name), f"{source}: ", QueryError)
         return self
 
 
@@ -111,8 +110,8 @@ def _exif_fov(path: Path) -> float | None:
         with Image.open(path) as img:
             exif = img.getexif().get_ifd(0x8769)  # the Exif sub-IFD
             w, h = img.size
-    except (OSError, UnidentifiedImageError, ValueError):
-        return None
+    except (OSError, UnidentifiedImageError, ValueError, Image.DecompressionBombError):
+        return None  # an image too large to trust is refused when it is read (read_image)
     f35 = exif.get(0xA405)  # FocalLengthIn35mmFilm
     if f35:
         return fov_from_focal_35mm(float(f35), w, h)
@@ -134,7 +133,7 @@ def read_camera_table(path: str | Path) -> dict[Path, CameraReading]:
     are unknown."""
     path = Path(path)
     try:
-        with open(path, newline="") as fh:
+        with open(path, newline="", encoding="utf-8-sig") as fh:  # a byte-order mark is not part of a name
             rows = list(csv.DictReader(fh))
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise QueryError(f"cannot read camera table {path}: {exc}") from exc
@@ -150,10 +149,13 @@ def read_camera_table(path: str | Path) -> dict[Path, CameraReading]:
                     values[attr] = float(cell)
                 except ValueError:
                     raise QueryError(f"{path} line {n}: {col} is not a number: {cell!r}") from None
-        image = Path((row.get("image") or "").strip())
-        if not str(image):
-            raise QueryError(f"{path} line {n}: no image named")
+        name = (row.get("image") or "").strip()
+        if not name:
+            raise QueryError(f"{path} line {n}: no image named (its image cell is empty)")
+        image = Path(name)
         image = image if image.is_absolute() else path.parent / image
+        if image in out:
+            raise QueryError(f"{path} line {n}: {image.name} has a row already: give each image one row")
         out[image] = CameraReading(**values).check(f"{path} line {n}")
     return out
 
@@ -200,9 +202,21 @@ def read_image(path: str | Path) -> np.ndarray:
     """An image file (PNG, JPEG, TIFF...) as RGB (H, W, 3) uint8."""
     import cv2
 
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    from geotiles.errors import RasterError
+    from geotiles.imaging import image_header_size
+
+    try:
+        image_header_size(path)  # the size from the header first: no decode of a declared 50000 x 50000 px
+    except RasterError as exc:
+        raise QueryError(first_line(exc)) from None
+    # bytes, then decode: OpenCV's file functions take names as str, which a non-UTF-8 name is not
+    try:
+        data = np.fromfile(Path(path), np.uint8)
+    except OSError as exc:
+        raise QueryError(f"cannot read image {path!s}: {first_line(exc)}") from None
+    bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if len(data) else None
     if bgr is None:
-        raise QueryError(f"cannot read image {path}")
+        raise QueryError(f"cannot read image {path!s}")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 

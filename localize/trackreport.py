@@ -158,13 +158,19 @@ def _save(fig, path: Path) -> None:
         fig.savefig(tmp, format="png")
 
 
-def write_track(frames: list[FrameTrack], summary: TrackSummary, output: str | Path,
-                maps: dict[str, str | Path]) -> list[Path]:
-    """Write the track's files beside ``output`` (a ``.geojson`` path); returns their paths."""
+def track_outputs(output: str | Path) -> list[Path]:
+    """The files :func:`write_track` writes for ``output`` (a ``.geojson`` path): it, and beside it
+    ``.csv``, ``-errors.png``, ``-map.png`` and ``-summary.json``."""
     out = Path(output)
     stem = out.with_suffix("")
-    paths = [out, stem.with_suffix(".csv"), Path(f"{stem}-errors.png"), Path(f"{stem}-map.png"),
-             Path(f"{stem}-summary.json")]
+    return [out, stem.with_suffix(".csv"), Path(f"{stem}-errors.png"), Path(f"{stem}-map.png"),
+            Path(f"{stem}-summary.json")]
+
+
+def write_track(frames: list[FrameTrack], summary: TrackSummary, output: str | Path,
+                maps: dict[str, str | Path]) -> list[Path]:
+    """Write the track's files (:func:`track_outputs`); returns their paths."""
+    paths = track_outputs(output)
     atomic_write_text(paths[0], dumps_json(track_geojson(frames)) + "\n")
     atomic_write_text(paths[1], track_csv(frames))
     e = summary.error_m

@@ -200,3 +200,15 @@ def pyramid_bbox(root, zoom):
     eps = 1e-9  # keep the box strictly inside the outer tiles' edges
     return (min(b.west for b in bounds) + eps, min(b.south for b in bounds) + eps,
             max(b.east for b in bounds) - eps, max(b.north for b in bounds) - eps), tiles
+
+
+def png_claiming(width: int, height: int) -> bytes:
+    """A PNG whose header declares ``width`` x ``height`` px (its one data chunk is tiny)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 16)) + chunk(b"IEND", b"")

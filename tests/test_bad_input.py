@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import rasterio
 from affine import Affine
-from conftest import make_map
+from conftest import make_map, png_claiming
 
 from geotiles.imaging import encode_png
 
@@ -95,6 +95,14 @@ def inputs(tmp_path_factory, vgg):
     (d / "truncated-model.json").write_text((d / "model.json").read_text())
     p["cameras.csv"] = d / "cameras.csv"
     p["cameras.csv"].write_text("image,heading\nnowhere.png,abc\n")
+    p["other-patches.h5"] = write_patches([p["map"]], d / "other-patches.h5", window=64, stride=64, resize=32,
+                                          names=["c"]).path
+    p["bad-labels.h5"] = d / "bad-labels.h5"
+    p["bad-labels.h5"].write_bytes(Path(p["patches.h5"]).read_bytes())
+    with h5py.File(p["bad-labels.h5"], "a") as h5:
+        h5["label"][0] = 9  # two district names: label 9 names none
+    p["duplicate.csv"] = d / "duplicate.csv"
+    p["duplicate.csv"].write_text("image,gsd\nimage.png,1.2\nimage.png,1.3\n")
     p["catalog"] = d / "catalog"
     from catalog.store import DistrictCatalog
 
@@ -116,6 +124,17 @@ def inputs(tmp_path_factory, vgg):
     p["folder"] = d / "folder"
     p["folder"].mkdir()
     (p["folder"] / "keep.txt").write_text("a user's file\n")
+    p["huge.png"] = d / "huge.png"
+    p["huge.png"].write_bytes(png_claiming(50_000, 50_000))
+    p["non-utf8.tif"] = d / "q\udcff\udcfe.tif"  # the bytes q\xff\xfe.tif: not UTF-8
+    p["non-utf8.tif"].write_bytes(data)
+    p["damaged-flight"] = d / "damaged-flight"
+    (p["damaged-flight"] / "frames").mkdir(parents=True)
+    (p["damaged-flight"] / "frames" / "000000.png").write_bytes(p["image.png"].read_bytes())
+    (p["damaged-flight"] / "cameras.csv").write_text("image,time,heading,altitude,fov\nframes/000000.png,0,0,100,60\n")
+    (p["damaged-flight"] / "poses.geojson").write_text('{"type": "FeatureCollection", "features": [{"type": "Fe')
+    p["link"] = d / "link"
+    p["link"].symlink_to(p["folder"])
     p["dir"] = d
     return p
 
@@ -254,16 +273,43 @@ CASES = {
     "fly-path-empty": (["fly", "--frames", "5", "-c", "{flycat}", "--path", "{empty.geojson}", "--out-dir", "{out}/f"], "JSON"),
     "fly-path-corrupt": (["fly", "--frames", "5", "-c", "{flycat}", "--path", "{corrupt.geojson}", "--out-dir", "{out}/f"], "JSON"),
     "fly-speed-nan": (["fly", "--frames", "5", "-c", "{catalog}", "--random", "--speed", "nan", "--out-dir", "{out}/f"], "finite"),
-    "fly-out-dir-not-a-flight": (["fly", "--frames", "5", "-c", "{flycat}", "--path", "{path.geojson}", "--out-dir", "{folder}",
-                                  "--overwrite"], "flight"),
+    "fly-out-dir-not-empty": (["fly", "--frames", "5", "-c", "{flycat}", "--path", "{path.geojson}", "--out-dir",
+                               "{folder}"], "exists"),
     "fly-path-polygon": (["fly", "--frames", "5", "-c", "{flycat}", "--path", "{area.geojson}", "--out-dir",
                           "{out}/f"], "LineString"),
     "fly-path-elsewhere": (["fly", "--frames", "5", "-c", "{flycat}", "--path", "{line.geojson}", "--out-dir",
                             "{out}/f"], "no district"),
     "track-flight-missing": (["track", "{dir}/nope", "-c", "{catalog}", "-o", "{out}/t.geojson"], "nope"),
     "track-flight-corrupt": (["track", "{flight}", "-c", "{catalog}", "-o", "{out}/t.geojson"], "flight"),
-    "track-flight-not-a-flight": (["track", "{folder}", "-c", "{catalog}", "-o", "{out}/t.geojson"], "flight"),
+    "track-flight-not-a-flight": (["track", "{folder}", "-c", "{catalog}", "-o", "{out}/t.geojson"],
+                                  "dus fly ... --out-dir"),
     "track-output-exists": (["track", "{flight}", "-c", "{catalog}", "-o", "{area.geojson}"], "exists"),
+    # the second pass: huge headers, names that are not UTF-8, damaged side files, symlinked outputs
+    "locate-image-huge-png": ([*LOC, "{huge.png}"], "pixels"),
+    "locate-image-non-utf8": (["locate", "--store", "{store.h5}", "{non-utf8.tif}", "-o", "{out}/p.geojson"],
+                              "not UTF-8"),
+    "add-map-non-utf8": (["catalog", "add", "x", "-c", "{catalog}", "--reference", "{non-utf8.tif}", "--query",
+                          "{map}"], "not UTF-8"),
+    "add-map-truncated": (["catalog", "add", "x", "-c", "{catalog}", "--reference", "{truncated.tif}", "--query",
+                           "{map}"], "truncated"),
+    "track-poses-truncated": (["track", "{damaged-flight}", "-c", "{catalog}", "-o", "{out}/t.geojson"], "damaged"),
+    "track-output-is-the-truth": (["track", "{damaged-flight}", "-c", "{catalog}", "-o",
+                                   "{damaged-flight}/poses.geojson", "--overwrite"], "also an input"),
+    "fly-out-dir-symlink": (["fly", "--frames", "5", "-c", "{flycat}", "--path", "{path.geojson}", "--out-dir",
+                             "{link}", "--overwrite"], "symbolic link"),
+    "fly-seed-negative": (["fly", "--frames", "5", "-c", "{flycat}", "--random", "--seed", "-1", "--out-dir",
+                           "{out}/f"], "seed"),
+    "fly-speed-huge": (["fly", "--frames", "5", "-c", "{flycat}", "--path", "{path.geojson}", "--speed", "1e308",
+                        "--out-dir", "{out}/f"], "m/s"),
+    "cameras-duplicate": ([*LOC, "--cameras", "{duplicate.csv}"], "one row"),
+    "train-val-other-districts": (["train", "-q", "--patches", "{patches.h5}", "--val", "{other-patches.h5}", "-o",
+                                   "{out}/m.pt"], "not among"),
+    "train-labels-out-of-range": (["train", "-q", "--patches", "{bad-labels.h5}", "-o", "{out}/m.pt"], "labels run"),
+    "evaluate-retrieval-tolerance-without-rotate": (["evaluate-retrieval", "--store", "{store.h5}", "--query-map",
+                                                     "{map}", "--heading-tolerance", "5", "--out-dir", "{out}/ev"],
+                                                    "goes with --rotate tolerance"),
+    "name-control-characters": (["catalog", "add", "x", "-c", "{catalog}", "--name", "a\nb", "--bbox", "31.3", "30.0",
+                                 "31.31", "30.01", "--reference", "esri", "--query", "bing"], "control character"),
 }
 
 

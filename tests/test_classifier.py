@@ -13,7 +13,12 @@ import torch
 from catalog.build import build
 from catalog.store import DistrictCatalog
 from localize.backbones import load_backbone
-from localize.classifier import VGG16_LAST_BLOCK, DistrictClassifier, evaluate_classifier, train_classifier
+from localize.classifier import (
+    VGG16_LAST_BLOCK,
+    DistrictClassifier,
+    evaluate_classifier,
+    train_classifier,
+)
 from localize.errors import ModelError
 
 

@@ -177,7 +177,13 @@ def test_fetch_bands_make_the_same_map(tmp_path):
 
 
 def test_patch_bands_make_the_same_file(heliopolis, tmp_path):
-    from geotiles.patches import PatchOptions, patch_bands, planned, write_patch_band, write_patches
+    from geotiles.patches import (
+        PatchOptions,
+        patch_bands,
+        planned,
+        write_patch_band,
+        write_patches,
+    )
 
     kw = {"window": 200, "stride": 90, "jitter": 20, "seed": 4, "split": 0.3, "resize": 64}
     maps = [heliopolis["reference"], heliopolis["query"]]  # two maps: a band may span both
@@ -221,3 +227,24 @@ def test_cli_build_on_two_local_workers(run_dus, tmp_path, vgg):
     assert len(cos) > 2 and cos.min() > 0.999
     with CityIndex(city) as c:
         assert c.districts == [DISTRICT, "nasr-city"]
+
+
+@pytest.mark.slow
+def test_ctrl_c_on_a_cluster_build_is_one_line_and_leaves_no_part(tmp_path):
+    """SIGINT to the whole process group, as a terminal's Ctrl-C: exit 130, 'dus: interrupted' and
+    nothing else (the workers ignore it; the client closes the cluster), no part folder left."""
+    root = tmp_path / "c"
+    DistrictCatalog.init(root, "synthetic7", size_px=640)
+    code = ("import signal, runpy, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            f"sys.argv = ['dus', 'build', '-c', {str(root)!r}, '--workers', '2', '--stage', 'fetch', '--stage', "
+            "'patches']; runpy.run_module('catalog', run_name='__main__')")
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True, env={**os.environ, "DUS_CACHE_DIR": str(tmp_path / "cache")})
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not any(root.rglob("*.tif")):  # a few maps made: mid-build
+        time.sleep(0.5)
+    os.killpg(p.pid, signal.SIGINT)
+    _, err = p.communicate(timeout=180)
+    lines = [x for x in err.splitlines() if x.strip() and not x.startswith("[")]  # less the build's progress
+    assert p.returncode == 130 and lines == ["dus: interrupted"], err[-2000:]
+    assert not [q for q in root.rglob("*") if ".part" in q.name]

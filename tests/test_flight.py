@@ -15,7 +15,16 @@ from rasterio.windows import Window
 
 from geotiles.maps import DistrictMap
 from localize.errors import FlightError
-from localize.flight import Camera, Faults, FlightPlan, FramePose, FrameRenderer, fly, read_flight, read_path
+from localize.flight import (
+    Camera,
+    Faults,
+    FlightPlan,
+    FramePose,
+    FrameRenderer,
+    fly,
+    read_flight,
+    read_path,
+)
 
 
 def _line(tmp_path, coords, name="path.geojson"):
@@ -87,8 +96,9 @@ def test_fly_writes_a_flight_folder(tmp_path):
             fly(plan, maps, out)
         (tmp_path / "mine").mkdir()
         (tmp_path / "mine" / "notes.txt").write_text("keep")
-        with pytest.raises(FlightError, match="not a flight folder"):
-            fly(plan, maps, tmp_path / "mine", overwrite=True)
+        with pytest.raises(FlightError, match="not empty"):
+            fly(plan, maps, tmp_path / "mine")
+        fly(plan, maps, tmp_path / "mine", overwrite=True)  # --overwrite replaces the flight's own files only
         assert (tmp_path / "mine" / "notes.txt").read_text() == "keep"
     assert leftovers(tmp_path) == []
     f = read_flight(out)

@@ -14,7 +14,12 @@ from rasterio.windows import Window
 
 from geotiles.errors import InvalidParameter, RasterError
 from geotiles.maps import DistrictMap
-from geotiles.samplers import BalancedSampler, GridSampler, JitteredSampler, RandomSampler
+from geotiles.samplers import (
+    BalancedSampler,
+    GridSampler,
+    JitteredSampler,
+    RandomSampler,
+)
 
 HOLE = (0, 40, 0, 50)  # rows 0-40, cols 0-50 are invalid
 

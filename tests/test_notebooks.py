@@ -60,3 +60,19 @@ def test_reproduction_report_is_generated_from_the_catalog(killed_demo, tmp_path
     acc = report["stages"]["classifier"]["cross_provider_accuracy"]
     assert "91.2%" in text and "200.75" in text and f"{acc:.1%}" in text
     assert f"{report['stages']['retrieval']['retrieval']['mean_m']:.1f} m mean" in text
+
+
+@pytest.mark.slow
+def test_notebooks_run_in_order_in_a_fresh_folder(tmp_path, monkeypatch):
+    """As a new user would: no demo made before; 01 makes the demo its defaults name, 02 keeps the
+    windows that catalog holds (and says which it left out), 04 flies the flight the demo lacks."""
+    monkeypatch.chdir(tmp_path)
+    build = tmp_path / "build" / "notebooks"
+    for p in notebooks.NOTEBOOKS:
+        small = {k: v for k, v in SMALL.get(p.name[:2], {}).items() if k != "WINDOWS"}  # the default windows
+        r = notebooks.run(p, build, small)
+        executed = nbformat.read(build / p.name, as_version=4)
+        errors = [o for c in executed.cells for o in c.get("outputs", []) if o.get("output_type") == "error"]
+        assert not errors, (p.name, errors[:1])
+        assert r["figures"], f"{p.name} showed no figure"
+    assert (tmp_path / "demo-out" / "flight-catalog" / "catalog.json").is_file()

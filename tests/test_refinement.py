@@ -18,7 +18,13 @@ from localize.errors import QueryError
 from localize.evaluation import Protocol, query_windows
 from localize.featurestore import FeatureStore, StoreOptions, build_store
 from localize.locate import Locator
-from localize.queries import CameraReading, fov_from_focal_35mm, image_metadata, read_camera_table, read_query
+from localize.queries import (
+    CameraReading,
+    fov_from_focal_35mm,
+    image_metadata,
+    read_camera_table,
+    read_query,
+)
 from localize.refine import ReferenceMap, correlate, fine_search, fine_tap
 from localize.views import search_poses, to_network
 

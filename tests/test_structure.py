@@ -9,7 +9,13 @@ from conftest import make_map
 
 from geotiles.maps import DistrictMap
 from localize import structure
-from localize.structure import BORDER, StructureMap, describe_map, orientation_field, query_template
+from localize.structure import (
+    BORDER,
+    StructureMap,
+    describe_map,
+    orientation_field,
+    query_template,
+)
 
 
 def parcels(seed: int, size: int, levels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -48,7 +48,8 @@ def fly_cmd(root, path_file, random_path, altitude, fov, size_px, frames, speed,
     """Render a drone flight from the catalog's query maps: frames, the drone's readings, the truth."""
     import numpy as np
 
-    from localize.flight import Camera, Faults, FlightPlan, fly, read_path
+    from geotiles.files import check_not_input
+    from localize.flight import Camera, Faults, FlightPlan, flight_files, fly, read_path
     from localize.flight import random_path as make_path
 
     from ..flights import query_maps
@@ -58,6 +59,7 @@ def fly_cmd(root, path_file, random_path, altitude, fov, size_px, frames, speed,
         raise click.UsageError("give exactly one of --path and --random")
     camera = Camera(altitude_m=altitude, fov_deg=fov, size_px=size_px)
     cat = DistrictCatalog.open(root)
+    check_not_input(flight_files(out_dir), [path_file, *cat.files()])
     maps = query_maps(cat)
     try:
         path = read_path(path_file) if path_file else make_path(maps, np.random.default_rng([seed, 0]))
@@ -91,14 +93,14 @@ def track_cmd(flight_dir, root, refine, heading_tolerance_deg, min_confidence, s
     Writes OUTPUT (.geojson: the track and a point per frame), and beside it OUTPUT.csv,
     OUTPUT-errors.png, OUTPUT-map.png and OUTPUT-summary.json.
     """
-    from geotiles.files import check_output_path
+    from geotiles.files import check_not_input, check_output_path
     from localize.backbones import load_backbone
     from localize.classifier import DistrictClassifier
     from localize.featurestore import FeatureStore
-    from localize.flight import read_flight
+    from localize.flight import flight_files, read_flight
     from localize.locate import Locator
     from localize.track import TrackOptions, summarize, track_flight
-    from localize.trackreport import write_track
+    from localize.trackreport import track_outputs, write_track
 
     from ..build import INDEX_PARAMS
     from ..flights import classifier_path, reference_maps, store_paths
@@ -107,8 +109,13 @@ def track_cmd(flight_dir, root, refine, heading_tolerance_deg, min_confidence, s
     check_output_path(output, overwrite)
     if output.suffix.lower() not in (".geojson", ".json"):
         raise click.UsageError("--output must be a .geojson file")
-    flight = read_flight(flight_dir)
     cat = DistrictCatalog.open(root)
+    outputs = track_outputs(output)
+    for out in outputs:
+        check_output_path(out, overwrite)
+    check_not_input(outputs, [*flight_files(flight_dir), *cat.files()])
+    maps = reference_maps(cat)  # checked before the work: a map gone is one line now, not after every frame
+    flight = read_flight(flight_dir)
     stores = [FeatureStore(p) for p in store_paths(cat).values()]
     model = classifier_path(cat)
     clf = DistrictClassifier.load(model) if model else None
@@ -118,7 +125,7 @@ def track_cmd(flight_dir, root, refine, heading_tolerance_deg, min_confidence, s
                  fine=refine) as loc:
         frames = track_flight(flight, loc, opts, progress=progress_printer(quiet))
     summary = summarize(frames)
-    write_track(frames, summary, output, reference_maps(cat))
+    write_track(frames, summary, output, maps)
     click.echo(dumps_json({k: v for k, v in summary.to_dict().items()
                            if k in ("frames", "tracked", "fixes", "converged_at", "district_accuracy", "error_m",
                                     "single_error_m", "seconds_per_frame")}))

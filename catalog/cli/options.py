@@ -20,6 +20,7 @@ from pathlib import Path
 import click
 
 from geotiles.errors import DusError, first_line
+from geotiles.files import printable
 from geotiles.samplers import MIN_WINDOW_PX
 from localize.registry import BACKBONES, DEFAULT_BACKBONE, WEIGHTS
 
@@ -51,9 +52,17 @@ FINITE = FiniteFloat()
 
 def run_cli(group: click.Group, args: Sequence[str] | None = None, prog_name: str = "dus") -> int:
     """Run a click group with one-line errors: exit 2 for bad input, 130 for an interrupt."""
+    import logging
+
     from geotiles import interrupts
 
     interrupts.install()
+    # GDAL's and libtiff's own messages (one per failed scanline on a full disk) are not the
+    # command's: its errors are raised, typed, and printed once below
+    gdal = logging.getLogger("rasterio")
+    gdal.propagate = False
+    if not gdal.handlers:
+        gdal.addHandler(logging.NullHandler())
     try:
         group.main(args=args, prog_name=prog_name, standalone_mode=False)
     except click.exceptions.Exit as exc:
@@ -66,10 +75,11 @@ def run_cli(group: click.Group, args: Sequence[str] | None = None, prog_name: st
         return 130
     except click.ClickException as exc:
         hint = f" (see '{prog_name} --help')" if isinstance(exc, click.UsageError) else ""
-        click.echo(f"{prog_name}: error: {exc.format_message()}{hint}", err=True)
+        click.echo(printable(f"{prog_name}: error: {exc.format_message()}{hint}"), err=True)
         return 2
     except DusError as exc:
-        click.echo(f"{prog_name}: error: {type(exc).__name__}: {first_line(exc)}", err=True)
+        # printable: a message that quotes a file name which is not UTF-8 must still print
+        click.echo(printable(f"{prog_name}: error: {type(exc).__name__}: {first_line(exc)}"), err=True)
         return 2
     return 0
 
@@ -101,7 +111,8 @@ output_option = click.option("-o", "--output", required=True, type=click.Path(di
                              help="Output file.")
 catalog_option = click.option("-c", "--catalog", "root", type=click.Path(file_okay=False, path_type=Path),
                               default=Path("."), show_default=True, help="Catalog folder.")
-seed_option = click.option("--seed", type=int, default=0, show_default=True, help="Seed of every random draw.")
+seed_option = click.option("--seed", type=click.IntRange(0, 2 ** 63 - 1), default=0, show_default=True,
+                           help="Seed of every random draw.")
 
 
 def out_dir_option(help: str, default: Path | None = None) -> Callable[[Callable], Callable]:

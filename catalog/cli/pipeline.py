@@ -12,7 +12,14 @@ from localize.registry import FAST_BACKBONE
 
 from ..build import STAGES
 from ..presets import PRESETS
-from .options import FINITE, backbone_option, catalog_option, logger, out_dir_option, quiet_option
+from .options import (
+    FINITE,
+    backbone_option,
+    catalog_option,
+    logger,
+    out_dir_option,
+    quiet_option,
+)
 from .tiles import district_size_option, full_option
 
 jobs_option = click.option("--jobs", "-j", type=click.IntRange(1, 32), default=2, show_default=True,
@@ -79,7 +86,7 @@ def catalog_add(slug, root, name, bbox, geojson, reference, query, zoom):
     from geotiles.providers import resolve_provider
     from geotiles.tilemath import validate_bbox
 
-    from ..store import DistrictCatalog, check_slug
+    from ..store import DistrictCatalog, check_slug, local_maps_overlap
 
     check_slug(slug)
     local = [Path(p).is_file() for p in (reference, query)]
@@ -91,7 +98,10 @@ def catalog_add(slug, root, name, bbox, geojson, reference, query, zoom):
             mapping(read_geojson_area(geojson)) if geojson else None)
     cat = DistrictCatalog.open(root)
     if all(local):
-        d = cat.add_maps(slug, name or slug, {"reference": Path(reference), "query": Path(query)}, geom)
+        maps = {"reference": Path(reference), "query": Path(query)}
+        d = cat.add_maps(slug, name or slug, maps, geom)
+        shares = local_maps_overlap(maps, geom)
+        click.echo("the reference map covers " + ", ".join(f"{v:.0%} of the {k}" for k, v in shares.items()))
     else:
         for p in (reference, query):
             resolve_provider(p)

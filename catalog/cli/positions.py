@@ -8,7 +8,13 @@ from pathlib import Path
 import click
 
 from geotiles.files import dumps_json
-from localize.registry import DESCRIPTORS, FAISS_KINDS, ROTATE_MODES, STORE_LAYERS, STORE_MODES
+from localize.registry import (
+    DESCRIPTORS,
+    FAISS_KINDS,
+    ROTATE_MODES,
+    STORE_LAYERS,
+    STORE_MODES,
+)
 
 from .options import (
     FINITE,
@@ -119,13 +125,20 @@ def locate_cmd(stores, model_path, images, camera_table, gsd_m, altitude, fov, h
     What is known of each image comes from its own metadata (EXIF focal length; DJI XMP yaw and
     relative altitude), then the --cameras table, then the options, each overriding the one before.
     """
-    from geotiles.files import check_not_input, check_output_path
+    from geotiles.errors import DusError, first_line
+    from geotiles.files import check_not_input, check_output_path, printable
     from geotiles.geodesy import feature_collection, polygon_feature, write_geojson
     from localize.backbones import load_backbone
     from localize.classifier import DistrictClassifier
+    from localize.errors import IncompleteBatch, QueryError
     from localize.featurestore import FeatureStore
     from localize.locate import Locator
-    from localize.queries import CameraReading, image_metadata, read_camera_table, read_query
+    from localize.queries import (
+        CameraReading,
+        image_metadata,
+        read_camera_table,
+        read_query,
+    )
 
     check_output_path(output, overwrite)
     table = read_camera_table(camera_table) if camera_table else {}
@@ -134,30 +147,47 @@ def locate_cmd(stores, model_path, images, camera_table, gsd_m, altitude, fov, h
         raise click.UsageError("give IMAGES, or a --cameras table that lists them")
     check_not_input(output, [*todo, *stores, model_path, camera_table])
     flags = CameraReading(heading_deg=heading, altitude_m=altitude, fov_deg=fov, gsd_m=gsd_m).check("options")
-    queries = []
-    for p in todo:
-        base = CameraReading() if no_metadata else image_metadata(p)
-        queries.append(read_query(p, base.merged(table.get(Path(p), CameraReading())).merged(flags)))
     opened = [FeatureStore(s) for s in stores]
     b = load_backbone(backbone, weights)
     clf = DistrictClassifier.load(model_path) if model_path else None
-    feats = []
+    feats, failed = [], []
+    tol = heading_tolerance_deg or 0.0
     with Locator(opened, b, clf, top_k=top_k, refine=refine, fine_scale=fine_scale) as loc:
-        for q in queries:
-            tol = heading_tolerance_deg or 0.0
-            best = loc.locate(q.rgb, q.gsd_m, q.heading_deg, heading_tolerance_deg=tol,
-                              scale_tolerance=scale_tolerance)[0]
-            feat = loc.position(best, q, image=q.name, told_heading_deg=q.heading_deg,
+        for p in todo:  # each image on its own: one that cannot be localized costs no other its answer
+            try:
+                base = CameraReading() if no_metadata else image_metadata(p)
+                q = read_query(p, base.merged(table.get(Path(p), CameraReading())).merged(flags))
+                found = loc.locate(q.rgb, q.gsd_m, q.heading_deg, heading_tolerance_deg=tol,
+                                   scale_tolerance=scale_tolerance)
+                if not found:
+                    raise QueryError(f"{p}: no candidate in any store")
+            except DusError as exc:
+                if len(todo) == 1:
+                    raise  # one image: its own error, as it is
+                reason = printable(f"{type(exc).__name__}: {first_line(exc)}")
+                failed.append((p, reason))
+                feats.append({"type": "Feature", "geometry": None, "properties": {"image": printable(p), "error": reason}})
+                click.echo(dumps_json({"image": printable(p), "error": reason}))
+                continue
+            best = found[0]
+            feat = loc.position(best, q, image=printable(q.name), told_heading_deg=q.heading_deg,
                                 heading_tolerance_deg=tol if q.heading_deg is not None else None,
                                 scale_tolerance=scale_tolerance)
             feats.append(feat)
             if footprint:
-                feats.append(polygon_feature(loc.footprint(best), {"image": q.name, "kind": "footprint"}))
+                feats.append(polygon_feature(loc.footprint(best), {"image": printable(q.name), "kind": "footprint"}))
             props = feat["properties"]
             click.echo(dumps_json({k: props[k] for k in ("image", "district", "lon", "lat", "score", "refined",
                                                          "confidence", "heading_deg")}
                                   | ({"error_m": round(props["error_m"], 2)} if "error_m" in props else {})))
+    if len(failed) == len(todo):  # nothing to write
+        raise IncompleteBatch(f"none of the {len(todo)} images could be localized (first: "
+                              f"{printable(Path(failed[0][0]).name)}: {failed[0][1]})")
     write_geojson(feature_collection(feats), output, overwrite=overwrite)
+    if failed:
+        raise IncompleteBatch(f"{len(failed)} of {len(todo)} images could not be localized (first: "
+                              f"{printable(Path(failed[0][0]).name)}: {failed[0][1]}); their reasons are in "
+                              f"{printable(output)}")
 
 
 @click.command("evaluate-retrieval")
@@ -201,6 +231,9 @@ def evaluate_retrieval_cmd(stores, query_maps, per_district, top_k, refine, fine
     check_output_dir(out_dir, overwrite)
     b = load_backbone(backbone, weights)
     clf = DistrictClassifier.load(model_path) if model_path else None
+    if heading_tolerance_deg is not None and rotate != "tolerance":
+        raise click.UsageError(f"--heading-tolerance goes with --rotate tolerance (with --rotate {rotate} the "
+                               "locator is told the heading exactly or not at all)")
     protocol = Protocol(rotate, 15.0 if heading_tolerance_deg is None else heading_tolerance_deg, scale_error)
     r = evaluate_retrieval(list(zip(stores, query_maps)), b, per_district=per_district, top_k=top_k, refine=refine,
                            fine_scale=fine_scale, seed=seed, classifier=clf, protocol=protocol,
@@ -208,7 +241,11 @@ def evaluate_retrieval_cmd(stores, query_maps, per_district, top_k, refine, fine
     out_dir.mkdir(parents=True, exist_ok=True)
     write_evaluation(r, out_dir / "retrieval.json")
     a = r["results"]["all"]
-    click.echo(dumps_json({"retrieval": a["retrieval"], "refined": a.get("refined")}))
+    click.echo(dumps_json({"evaluated": a["evaluated"], "asked": a["asked"], "retrieval": a["retrieval"],
+                           "refined": a.get("refined")}))
+    if a["evaluated"] < a["asked"]:
+        click.echo(f"dus: {a['asked'] - a['evaluated']} of {a['asked']} queries were not evaluated (first: "
+                   f"{a['refused'][0]}); retrieval.json lists why", err=True)
 
 
 COMMANDS = (index_cmd, locate_cmd, evaluate_retrieval_cmd)

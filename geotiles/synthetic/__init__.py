@@ -15,7 +15,14 @@ from __future__ import annotations
 from .city import SPEC_PREFIX, SyntheticCity, parse_spec, synthetic_source
 from .render import LOOKS, ROLES, DistrictRenderer, RoleLook
 from .scene import Scene
-from .specs import CAIRO7, CITIES, DEMO_SIZE_PX, MIN_SIZE_PX, DistrictSpec, city_districts
+from .specs import (
+    CAIRO7,
+    CITIES,
+    DEMO_SIZE_PX,
+    MIN_SIZE_PX,
+    DistrictSpec,
+    city_districts,
+)
 from .styles import STYLES, generate_scene
 
 __all__ = [
