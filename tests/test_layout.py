@@ -1,4 +1,4 @@
-"""The layout shows the flow: packages import downwards only, no private names across packages
+"""The layout shows the flow: packages import downwards only, no private names across modules
 (imported or used as attributes), no import cycles (imports inside functions included), each
 package importable on its own, and every command answers --help."""
 
@@ -53,10 +53,10 @@ def test_packages_import_downwards_only():
                 assert PACKAGES.index(top) <= mine, f"{name} imports {mod}"
 
 
-def test_no_private_helpers_across_packages():
+def test_no_private_helpers_across_modules():
     for name, path in modules().items():
         for mod, names in imports(name, path):
-            if mod.split(".")[0] in PACKAGES and mod.split(".")[0] != name.split(".")[0]:
+            if mod.split(".")[0] in PACKAGES and mod != name:
                 private = [n for n in names + mod.split(".") if n.startswith("_") and not n.startswith("__")]
                 assert not private, f"{name} imports {private} from {mod}"
 
@@ -79,18 +79,16 @@ def private_names(path: Path) -> tuple[set[str], list[tuple[int, str]]]:
     return private, [(line, a) for line, a in used if a.startswith("_") and not a.startswith("__")]
 
 
-def test_no_private_attributes_across_packages():
-    """``obj._name`` where only another package defines ``_name`` (e.g. a dataset's private index)."""
-    defined: dict[str, set[str]] = {p: set() for p in PACKAGES}
-    reads = []
+def test_no_module_reads_another_modules_private_names():
+    """``obj._name`` where only another module of ours defines ``_name`` (e.g. a dataset's private index)."""
+    defined, reads = {}, []
     for name, path in modules().items():
         mine, used = private_names(path)
-        pkg = name.split(".")[0]
-        defined[pkg] |= mine
-        reads += [(pkg, name, line, a) for line, a in used]
-    for pkg, name, line, attr in reads:
-        others = [q for q in PACKAGES if q != pkg and attr in defined[q]]
-        assert not others or attr in defined[pkg], f"{name}:{line} reads {attr} of {others[0]}"
+        defined[name] = mine
+        reads += [(name, line, a) for line, a in used]
+    for name, line, attr in reads:
+        others = [m for m, d in defined.items() if m != name and attr in d]
+        assert not others or attr in defined[name], f"{name}:{line} reads {attr} of {others[0]}"
 
 
 def test_no_import_cycles():
