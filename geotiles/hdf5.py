@@ -3,12 +3,11 @@
 :func:`hdf5_writer` opens a new file so that a write that fails (the disk full) fails once, as
 an exception, and leaves nothing behind: HDF5 would otherwise keep trying to flush its caches
 into the full file as its objects are freed, and crash the process at exit.
-A damaged chunk fails its read instead of being used:
 
 Every dataset a stage writes (patch files, feature stores, city indexes) goes through
-:func:`checked_dataset`, which chunks it and turns on HDF5's Fletcher-32 filter; h5py then
-raises ``OSError`` on reading a chunk whose bytes changed, and each reader turns that into its
-own typed error.
+:func:`checked_dataset`, which chunks it and turns on HDF5's Fletcher-32 filter: a damaged
+chunk fails its read instead of being used (h5py raises ``OSError``, which each reader turns
+into its own typed error).
 """
 
 from __future__ import annotations

@@ -29,7 +29,7 @@ class Range:
         if not ok:
             lo = "(" if self.low_open else "["
             raise error(f"{where}{self.label} must lie in {lo}{self.low:g}, {self.high:g}] {self.unit}, "
-                                   f"got {value}")
+                        f"got {value}")
         return v
 
 

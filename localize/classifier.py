@@ -14,7 +14,7 @@ import dataclasses
 import hashlib
 import json
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,12 +29,17 @@ from .backbones import Backbone, check_compatible, load_backbone, tensor_digest
 from .errors import ModelError, QueryError
 
 
-def relabel(y: np.ndarray, names: Sequence[str], classes: Sequence[str]) -> np.ndarray:
-    """Labels ``y`` indexing ``names`` as indices into ``classes`` (districts matched by name)."""
+def check_districts(names: Iterable[str], classes: Sequence[str]) -> None:
+    """Refuse districts ``names`` that are not among a model's ``classes`` (:class:`ModelError`)."""
     other = [n for n in names if n not in classes]
     if other:
         raise ModelError(f"districts {other} are not among the model's {list(classes)}: train and validate on "
                          "patch files of the same districts")
+
+
+def relabel(y: np.ndarray, names: Sequence[str], classes: Sequence[str]) -> np.ndarray:
+    """Labels ``y`` indexing ``names`` as indices into ``classes`` (districts matched by name)."""
+    check_districts(names, classes)
     return np.array([list(classes).index(n) for n in names], np.int64)[y]
 
 
@@ -244,7 +249,7 @@ def train_classifier(backbone: Backbone, train: str | Path | Sequence[str | Path
         raise ModelError("--fine-tune retrains VGG16's last conv block: use --backbone vgg16 with the block5_pool tap")
     has_split, windows, ground, names = False, set(), [], set()
     vals = [] if val is None else [Path(val)] if isinstance(val, (str, Path)) else [Path(v) for v in val]
-    for f in vals:  # checked before any feature is computed (and cached beside the files)
+    for f in vals:
         try:
             with h5py.File(f, "r") as h5:
                 names |= {str(n) for n in h5.attrs["district_names"]}
@@ -261,9 +266,7 @@ def train_classifier(backbone: Backbone, train: str | Path | Sequence[str | Path
                 ground += [float(g) for g in np.atleast_1d(h5.attrs.get("gsd_m", old))]
         except (OSError, KeyError, ValueError) as exc:
             raise PatchFileError(f"{f} is not a patch file (make one with dus patches): {first_line(exc)}") from None
-    if names - train_names:
-        raise ModelError(f"districts {sorted(names - train_names)} are not among the model's {sorted(train_names)}: "
-                         "train and validate on patch files of the same districts")
+    check_districts(sorted(names), sorted(train_names))  # before any feature is computed and cached
     if len(windows) > 1:
         raise ModelError(f"training files have different window sizes {sorted(windows)}: one model per window size")
     window = windows.pop()

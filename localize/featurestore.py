@@ -236,18 +236,20 @@ def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, op
         ul = cells.astype(np.float64) * g.cell_map_px  # upper-left map px (row, col)
         cx, cy = m.window_centre(ul[:, 1], ul[:, 0], window)
         lon, lat = m.lonlat(ul[:, 1] + window / 2, ul[:, 0] + window / 2)
-        refine = _encode_refinement(source.refine_fmap, g, m, refine_tap(backbone)) \
-            if source.refine_fmap is not None else None
+        rt = refine_tap(backbone)
+        refine = _encode_refinement(source.refine_fmap, g, m, rt) if source.refine_fmap is not None else None
         structure = describe_map(m, window)
         meta = StoreMeta(district=district or m.district_name, backbone=backbone.describe(), tap=o.tap,
                          window_px=window, input_px=o.input_px, cell=g.cell, stride_cells=stride_cells,
                          stride_px=stride_cells * g.cell_map_px, mode=o.mode, descriptor=o.descriptor,
                          crs=m.crs.to_wkt(), transform=tuple(m.transform.to_gdal()), width=m.width, height=m.height,
                          gsd_m=m.gsd_m, map=str(m.path.resolve()),
-                         refine_tap=refine_tap(backbone) if refine is not None else None,
+                         refine_tap=rt if refine is not None else None,
                          refine_cell_px=refine[2] if refine is not None else None,
                          structure_cell_px=structure.cell_px, faiss=o.faiss_index)
-        content = StoreContent(source, cells, codec, fitted, o, meta, np.stack([cx, cy, lon, lat]), refine,
+        # values per window: the compact code's, or a whole flattened feature map
+        dims = codec.dims if codec else int(np.prod(source.maps(np.arange(1)).shape[1:]))
+        content = StoreContent(source, cells, codec, fitted, o, meta, np.stack([cx, cy, lon, lat]), dims, refine,
                                structure)
         with atomic_output(out, needed_bytes=_store_bytes(content)) as tmp:
             dims_out, itemsize = _write_store(tmp, content, t0, progress)
@@ -317,6 +319,7 @@ class StoreContent:
     options: StoreOptions
     meta: StoreMeta
     centres: np.ndarray
+    dims: int  # values per window descriptor
     refine: tuple[RefineCodec, np.ndarray, float, np.ndarray] | None = None
     structure: StructureMap | None = None
 
@@ -328,8 +331,7 @@ def _store_bytes(c: StoreContent) -> int:
         return -(-n // chunk) * chunk
 
     n = len(c.cells)
-    dims = c.options.dims if c.codec is not None else 512 * c.options.grid ** 2
-    size = n * (dims * (2 if c.codec is not None else 4) + 48) + (1 << 20)
+    size = n * (c.dims * (2 if c.codec is not None else 4) + 48) + (1 << 20)
     if c.codec is not None:
         size += sum(v.nbytes for v in c.codec.to_arrays().values())
     if c.refine is not None:
@@ -376,7 +378,7 @@ def _write_store(path: Path, c: StoreContent, t0: float, progress: Progress | No
     source, codec, fitted, meta = c.source, c.codec, c.fitted, c.meta
     n, b = len(c.cells), source.batch
     with hdf5_writer(path) as h5:
-        dims = codec.dims if codec else int(np.prod(source.maps(np.arange(1)).shape[1:]))
+        dims = c.dims
         dt = np.float16 if codec else np.float32
         dset = checked_dataset(h5, "descriptors", shape=(n, dims), dtype=dt,
                                chunks=(min(n, max(1, 2 ** 20 // dims)), dims))

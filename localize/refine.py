@@ -204,13 +204,19 @@ class ReferenceMap:
                      margin=margin, border=p.border)
 
 
+def check_fine_scale(fine_scale: float) -> float:
+    """``fine_scale`` if it lies in :data:`FINE_SCALES`, else :class:`QueryError`."""
+    lo, hi = FINE_SCALES
+    if not lo <= fine_scale <= hi:
+        raise QueryError(f"the fine stage's scale must lie in [{lo:g}, {hi:g}], got {fine_scale}")
+    return fine_scale
+
+
 def fine_tap(fine_scale: float, taps: tuple[str, ...] | None = None) -> str:
     """The fine stage's tap at ``fine_scale`` times the store's network scale: the first (deepest)
     of the backbone's ``fine`` taps (default: the default backbone's) whose cells are at most
     :data:`FINE_CELL` network px of the store's scale."""
-    lo, hi = FINE_SCALES
-    if not lo <= fine_scale <= hi:
-        raise QueryError(f"the fine stage's scale must lie in [{lo:g}, {hi:g}], got {fine_scale}")
+    check_fine_scale(fine_scale)
     taps = taps or BACKBONE_SPECS[DEFAULT_BACKBONE].roles[FINE_ROLE]
     fit = [t for t in taps if TAP_STRIDE[t] / fine_scale <= FINE_CELL + 1e-9]
     if not fit:

@@ -58,9 +58,6 @@ class BackboneSpec:
                               f"use one that has: {', '.join(have)}")
         return self.roles[role]
 
-    def stride(self, tap: str) -> int:
-        return self.taps[tap].stride
-
 
 #: What each role is for, in the error that names a missing one.
 ROLE_NEEDS = {REFINE_ROLE: "stride-4 map the refinement correlates",
@@ -133,7 +130,6 @@ WEIGHTS = ("auto", "packaged", "torchvision")
 TAPS = tuple(dict.fromkeys(t for s in BACKBONE_SPECS.values() for t in s.taps))
 #: Output stride of every tap (a name means one stride in every backbone that has it).
 TAP_STRIDE = {t: s.taps[t].stride for s in BACKBONE_SPECS.values() for t in s.taps}
-assert all(s.taps[t].stride == TAP_STRIDE[t] for s in BACKBONE_SPECS.values() for t in s.taps)
 #: Taps a feature store can use (stride 4 or more).
 STORE_LAYERS = tuple(t for t in TAP_STRIDE if TAP_STRIDE[t] >= 4)
 

@@ -32,7 +32,7 @@ from geotiles.maps import DistrictMap
 from .backbones import Backbone
 from .errors import QueryError, StoreError
 from .featurestore import FeatureStore
-from .refine import FINE_SCALES, fine_search, fine_tap, parabola_offset
+from .refine import check_fine_scale, fine_search, fine_tap, parabola_offset
 from .registry import FINE_ROLE, REFINE_ROLE
 from .structure import CELLS_PER_WINDOW, query_template
 from .views import Pose, covers, to_network
@@ -95,9 +95,7 @@ class SearchOptions:
         if self.top_k < 1:
             raise QueryError(f"top_k must be at least 1, got {self.top_k}")
         if self.fine_scale is not None:
-            lo, hi = FINE_SCALES
-            if not lo <= self.fine_scale <= hi:
-                raise QueryError(f"the fine stage's scale must lie in [{lo:g}, {hi:g}], got {self.fine_scale}")
+            check_fine_scale(self.fine_scale)
 
 
 @dataclass

@@ -40,6 +40,13 @@ def test_vgg16_spec_strides_and_roles(vgg):
     assert vgg.role(REFINE_ROLE) == ("block3_conv3",) and vgg.spec.store_tap == "block4_pool"
 
 
+def test_a_tap_name_means_one_stride_in_every_backbone():
+    """TAP_STRIDE keys strides by tap name alone: two backbones may share a name only with its stride."""
+    from localize.registry import TAP_STRIDE
+
+    assert all(s.taps[t].stride == TAP_STRIDE[t] for s in BACKBONE_SPECS.values() for t in s.taps)
+
+
 def test_unknown_backbone_and_missing_role_are_typed():
     with pytest.raises(UnknownBackbone, match="resnet"):
         backbone_spec("resnet-9000")
