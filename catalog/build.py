@@ -240,11 +240,38 @@ def index_tasks(ctx: BuildContext, districts: list[District]) -> list[Task]:
     return [t for d in districts for t in _index_tasks(ctx.catalog, d)]
 
 
+def store_key(window_m: float | None = None) -> str:
+    """The artefact key of a district's feature store: ``store-LAYER`` for the index stage's
+    window, ``store-LAYER-Wm`` for a window of W ground metres."""
+    return f"store-{INDEX_PARAMS['tap']}" + ("" if window_m is None else f"-{window_m:g}m")
+
+
+def store_keys(d: District) -> list[str]:
+    """The keys of a district's feature stores, largest window first."""
+    return [store_key(w) for w in d.windows_m] if d.windows_m else [store_key()]
+
+
 def _index_tasks(cat: DistrictCatalog, d: District) -> list[Task]:
     art = d.artefacts.get("reference-map")
     if art is None:
         return []
-    p = on_ground(art.path, INDEX_PARAMS, ("window", "stride"))
+    if not d.windows_m:
+        return [_index_task(cat, d, art, on_ground(art.path, INDEX_PARAMS, ("window", "stride")), None)]
+    from geotiles.maps import DistrictMap
+    from geotiles.samplers import MIN_WINDOW_PX
+
+    with DistrictMap(art.path) as m:
+        gsd_m = m.gsd_m
+    tasks = []
+    for w in d.windows_m:  # the window's ground size, its stride a tenth of it (the index stage's ratio)
+        px = max(MIN_WINDOW_PX, round(w / gsd_m))
+        sized = {**INDEX_PARAMS, "window": px, "stride": max(1, round(px * INDEX_PARAMS["stride"]
+                                                                      / INDEX_PARAMS["window"]))}
+        tasks.append(_index_task(cat, d, art, sized, w))
+    return tasks
+
+
+def _index_task(cat: DistrictCatalog, d: District, art, p: dict, window_m: float | None) -> Task:
     params = {"stage": "index", "map_sha256": art.sha256, **p}
 
     def options():
@@ -274,8 +301,9 @@ def _index_tasks(cat: DistrictCatalog, d: District) -> list[Task]:
         return Blocks(len(cut), lambda i, part: write_store_block(art.path, part, stage_backbone(p, True), cut[i],
                                                                   options()), merge, ".npz")
 
-    return [Task(d.slug, f"store-{p['tap']}", cat.root / d.slug / f"store-{p['tap']}.h5", params,
-                 ["data", "index"], run, blocks if p["mode"] == "dense" else None)]
+    key = store_key(window_m)
+    return Task(d.slug, key, cat.root / d.slug / f"{key}.h5", params, ["data", "index"], run,
+                blocks if p["mode"] == "dense" else None)
 
 
 #: The retrieval stage: jittered query-provider windows against every district's store.
@@ -285,8 +313,7 @@ RETRIEVAL_PARAMS = {"per_district": 6, "top_k": 10, "refine": True, "seed": 0}
 def retrieval_tasks(ctx: BuildContext, districts: list[District]) -> list[Task]:
     """Errors in metres of every district's query windows (``retrieval.json``; GeoJSON positions beside it)."""
     cat = ctx.catalog
-    key = f"store-{INDEX_PARAMS['tap']}"
-    stores = [d.artefacts.get(key) for d in districts]
+    stores = [d.artefacts.get(store_keys(d)[0]) for d in districts]
     qmaps = [d.artefacts.get("query-map") for d in districts]
     if not districts or None in stores or None in qmaps:
         return []

@@ -200,14 +200,13 @@ def flight_stage(out: Path, *, single_every: int = SINGLE_EVERY, log: Callable[[
     import math
 
     from localize.backbones import load_backbone
-    from localize.featurestore import FeatureStore
     from localize.flight import FlightPlan, fly, read_flight
     from localize.locate import Locator
     from localize.track import TrackOptions, summarize, track_flight
     from localize.trackreport import write_track
 
     from .build import INDEX_PARAMS
-    from .flights import query_maps, reference_maps, store_paths
+    from .flights import flight_stores, query_maps, reference_maps
 
     t = time.perf_counter()
     root = out / "flight-catalog"
@@ -225,7 +224,7 @@ def flight_stage(out: Path, *, single_every: int = SINGLE_EVERY, log: Callable[[
     finally:
         for m in maps.values():
             m.close()
-    stores = [FeatureStore(p) for p in store_paths(cat).values()]
+    stores = flight_stores(cat, plan.camera.gsd_m() * plan.camera.size_px)
     with Locator(stores, load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"]), refine=True) as loc:
         opts = TrackOptions(single_frame=single_every > 0, single_every=max(1, single_every))
         frames = track_flight(read_flight(out / "flight"), loc, opts)

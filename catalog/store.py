@@ -111,6 +111,37 @@ def local_maps_overlap(maps: dict[str, str | Path], geometry: dict | None = None
     return shares
 
 
+def common_area(maps: dict[str, str | Path], geometry: dict | None = None):
+    """Where every map (and ``geometry``, if given) has valid pixels: a shapely geometry, lon/lat;
+    a :class:`CatalogError` where they share none."""
+    from geotiles.maps import DistrictMap
+
+    area = shape(geometry) if geometry is not None else None
+    for path in maps.values():
+        with DistrictMap(path) as m:
+            o = m.valid_outline()
+        if o is None:
+            raise CatalogError(f"{Path(path).name} has no valid pixel")
+        area = shape(o) if area is None else area.intersection(shape(o))
+    if area is None or area.is_empty or area.area == 0:
+        raise CatalogError("the maps share no area with valid pixels: give maps of the same place")
+    return area
+
+
+def check_windows_m(windows_m: list[float]) -> tuple[float, ...]:
+    """Store window sizes on the ground (m), each finite and in [20, 5000], distinct, largest first."""
+    import math
+
+    out = []
+    for w in windows_m:
+        if not (isinstance(w, (int, float)) and math.isfinite(w) and 20 <= w <= 5000):
+            raise CatalogError(f"a store window must lie in [20, 5000] m on the ground, got {w}")
+        out.append(float(w))
+    if len(set(out)) != len(out):
+        raise CatalogError(f"store windows given twice: {sorted(out)}")
+    return tuple(sorted(out, reverse=True))
+
+
 def check_slug(slug: str) -> str:
     """Return ``slug`` if it is safe as a folder name (lowercase letters, digits, inner dashes)."""
     if not isinstance(slug, str) or not _SLUG.fullmatch(slug):
@@ -155,11 +186,14 @@ class District:
     zoom: int
     style: str | None
     artefacts: dict[str, Artefact]
+    flight_area: dict | None = None  # where every map has valid pixels (lon/lat), when recorded
+    windows_m: tuple[float, ...] = ()  # store window sizes on the ground (m) [default: the index stage's]
 
     def to_dict(self) -> dict:
         return {
             "slug": self.slug, "name": self.name, "bbox": list(self.bbox), "zoom": self.zoom,
             "providers": self.providers, "style": self.style, "geometry": self.geometry,
+            "flight_area": self.flight_area, "windows_m": list(self.windows_m),
             "artefacts": {k: {"path": str(a.path), "sha256": a.sha256, "size": a.size, "provenance": a.provenance}
                           for k, a in self.artefacts.items()},
         }
@@ -175,8 +209,10 @@ class DistrictCatalog:
     # -- creation and loading -----------------------------------------------
     @classmethod
     def init(cls, root: str | Path, preset: str | None = None, *, full: bool = False, size_px: int | None = None,
-             providers: dict[str, str] | None = None) -> DistrictCatalog:
-        """Create a catalog folder, empty or from a preset (``cairo7``, ``synthetic7``)."""
+             providers: dict[str, str] | None = None, windows_m: list[float] | None = None) -> DistrictCatalog:
+        """Create a catalog folder, empty or from a preset (``cairo7``, ``synthetic7``); ``windows_m``:
+        the ground sizes (m) of every preset district's store windows (see :meth:`add_maps`)."""
+        windows = check_windows_m(windows_m or [])
         root = Path(root)
         if (root / "catalog.json").exists():
             raise CatalogExists(f"a catalog already exists at {root}")
@@ -193,7 +229,9 @@ class DistrictCatalog:
         )
         cat = cls(root, stac)
         for t in templates:
-            cat._add(t)
+            item = cat._add(t)
+            if windows:
+                item.properties["dus:windows_m"] = list(windows)
         cat.save()
         return cat
 
@@ -251,13 +289,18 @@ class DistrictCatalog:
         self.save()
         return self.district(slug)
 
-    def add_maps(self, slug: str, name: str, maps: dict[str, str | Path], geometry: dict | None = None) -> District:
+    def add_maps(self, slug: str, name: str, maps: dict[str, str | Path], geometry: dict | None = None, *,
+                 common: bool = False, windows_m: list[float] | None = None) -> District:
         """Add a district from local GeoTIFFs, one per role (``reference``, ``query``).
 
         Each map is checked (georeferenced, RGB), copied into the district's folder as
         ``<role>.tif`` and recorded as its ``<role>-map`` artefact, so the build starts from
-        it instead of fetching tiles. The district's polygon is ``geometry`` (lon/lat) or the
-        reference map's extent; its zoom is the coarsest whose pixels are as fine as the map's.
+        it instead of fetching tiles. The district's polygon is ``geometry`` (lon/lat), else,
+        with ``common``, where every map has valid pixels, else the reference map's extent; its
+        zoom is the coarsest whose pixels are as fine as the map's. Where every map (and the
+        polygon) has valid pixels is recorded as the district's flight area. ``windows_m``: the
+        ground sizes (m) of the district's feature stores' windows, one store each [default:
+        the index stage's window].
         """
         from geotiles.files import atomic_copy
         from geotiles.maps import DistrictMap
@@ -267,13 +310,18 @@ class DistrictCatalog:
         if "reference" not in maps:
             raise CatalogError("a district from local maps needs a reference map")
         local_maps_overlap(maps, geometry)  # each map checked before anything is written
+        windows = check_windows_m(windows_m or [])
+        area = common_area(maps, geometry)
         with DistrictMap(maps["reference"]) as ref:
             lat = float(ref.lonlat(ref.width / 2, ref.height / 2)[1])
             zoom = zoom_for_gsd(lat, ref.gsd_m)
-            geom = geometry or ref.outline()
+            geom = geometry or (mapping(area) if common else ref.outline())
         t = DistrictTemplate(slug, name, tuple(shape(geom).bounds),
                              {role: f"file:{Path(p).name}" for role, p in maps.items()}, zoom)
-        self._add(t, geom)
+        item = self._add(t, geom)
+        item.properties["dus:flight_area"] = json.loads(json.dumps(mapping(area)))
+        if windows:
+            item.properties["dus:windows_m"] = list(windows)
         self.save()
         folder = self.district_dir(slug)
         for role, src in sorted(maps.items()):
@@ -316,7 +364,18 @@ class DistrictCatalog:
                 asset.extra_fields.get("dus:mtime_ns"),
             )
         return District(slug, p.get("title", slug), item.geometry, tuple(item.bbox), p.get("dus:providers", {}),
-                        int(p.get("dus:zoom", 17)), p.get("dus:style"), arts)
+                        int(p.get("dus:zoom", 17)), p.get("dus:style"), arts, p.get("dus:flight_area"),
+                        tuple(float(w) for w in p.get("dus:windows_m", [])))
+
+    def flight_area(self):
+        """Where a flight can be localized: the union of every district's area where all its maps
+        have valid pixels (its polygon where none was recorded), a shapely geometry (lon/lat)."""
+        from shapely.ops import unary_union
+
+        parts = [shape(d.flight_area or d.geometry) for d in self.districts()]
+        if not parts:
+            raise CatalogError(f"{self.root} holds no districts: add one with dus catalog add")
+        return unary_union(parts)
 
     def files(self) -> list[Path]:
         """Every file the catalog reads: ``catalog.json``, each district's item, and every recorded

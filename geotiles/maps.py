@@ -406,6 +406,27 @@ class DistrictMap:
             rgb, valid = self.read(Window(int(c), int(r), size, size), (out, out))
             yield int(r), int(c), np.ascontiguousarray(rgb.transpose(1, 2, 0)), valid
 
+    def valid_outline(self, max_px: int = 256) -> dict | None:
+        """Where the map has valid pixels, as a GeoJSON (Multi)Polygon (lon/lat), traced on an
+        overview whose longer side is ``max_px`` (so to about a ``max_px``-th of the map); None
+        where no pixel is valid."""
+        from rasterio.features import shapes
+        from shapely.geometry import mapping, shape
+        from shapely.ops import unary_union
+
+        scale = max(self.width, self.height) / max_px
+        out = (max(1, round(self.height / scale)), max(1, round(self.width / scale)))
+        _, valid = self.read(out_shape=out, resampling=Resampling.nearest, strict_mask=True)
+        if not valid.any():
+            return None
+        to_map = self.transform * Affine.scale(self.width / out[1], self.height / out[0])
+        parts = []
+        for geom, _ in shapes(valid.astype(np.uint8), mask=valid, transform=to_map):
+            ring = np.asarray(geom["coordinates"][0], np.float64)
+            lon, lat = to_lonlat(self.crs, ring[:, 0], ring[:, 1])
+            parts.append(shape({"type": "Polygon", "coordinates": [np.column_stack([lon, lat]).tolist()]}))
+        return mapping(unary_union(parts).buffer(0))
+
     def thumbnail(self, max_px: int = 320, background: int = 255) -> np.ndarray:
         """An overview (h, w, 3) uint8 of the whole map, its longer side ``max_px``; masked pixels
         take the ``background`` grey level."""

@@ -108,6 +108,7 @@ class FramePose:
     altitude_m: float
     heading_deg: float
     district: str | None = None
+    outside: bool = False  # off the area where the maps can localize a frame (no miss when lost)
 
     @property
     def image(self) -> str:
@@ -170,29 +171,42 @@ def path_length_m(pts: Sequence[tuple[float, float]]) -> float:
     return float(np.sum(GEOD.inv(lon[:-1], lat[:-1], lon[1:], lat[1:])[2]))
 
 
-def random_path(maps: dict[str, DistrictMap], rng: np.random.Generator, districts: int = 3) -> list[tuple[float, float]]:
+def random_path(maps: dict[str, DistrictMap], rng: np.random.Generator, districts: int = 3,
+                area=None) -> list[tuple[float, float]]:
     """A path through up to ``districts`` random districts: a random point in the middle 60 %
-    of each map, visited in the order that keeps the path short."""
+    of each map (three in a catalog of one district), visited in the order that keeps the path
+    short. With ``area`` (a shapely geometry, lon/lat: where the maps can localize a frame, see
+    :meth:`catalog.store.DistrictCatalog.flight_area`), every point lies in it, and so does the
+    path wherever the area is convex."""
     if not maps:
         raise FlightError("no district maps to fly over")
     names = sorted(maps)
     chosen = [names[i] for i in rng.permutation(len(names))[:max(2, districts)]]
+    if len(chosen) == 1:
+        chosen *= 3
     pts = []
     for n in chosen:
         m = maps[n]
-        col, row = rng.uniform(0.2, 0.8) * m.width, rng.uniform(0.2, 0.8) * m.height
-        lon, lat = m.lonlat(col, row)
-        pts.append((float(lon), float(lat)))
-    if len(pts) == 1:
-        m = maps[chosen[0]]
-        lon, lat = m.lonlat(0.8 * m.width, 0.8 * m.height)
-        pts.append((float(lon), float(lat)))
+        for _ in range(1000):
+            col, row = rng.uniform(0.2, 0.8) * m.width, rng.uniform(0.2, 0.8) * m.height
+            lon, lat = (float(v) for v in m.lonlat(col, row))
+            if area is None or area.contains(_point(lon, lat)):
+                break
+        else:
+            raise FlightError(f"the middle of {n}'s map lies outside the area both maps cover")
+        pts.append((lon, lat))
     order = [0]
     while len(order) < len(pts):
         last = pts[order[-1]]
         rest = [i for i in range(len(pts)) if i not in order]
         order.append(min(rest, key=lambda i: GEOD.inv(*last, *pts[i])[2]))
     return check_path([pts[i] for i in order])
+
+
+def _point(lon: float, lat: float):
+    from shapely.geometry import Point
+
+    return Point(lon, lat)
 
 
 def sample_path(pts: Sequence[tuple[float, float]], distances_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -397,19 +411,23 @@ class FlightSummary:
     length_m: float
     seconds: float
     districts: list[str]
+    outside: int = 0  # frames off the area where the maps can localize one
 
     def line(self) -> str:
-        return (f"{self.frames} frames ({self.covered} over the maps) along {self.length_m:.0f} m, "
+        off = f", {self.outside} off the area both maps cover" if self.outside else ""
+        return (f"{self.frames} frames ({self.covered} over the maps{off}) along {self.length_m:.0f} m, "
                 f"{self.seconds:.0f} s of flight over {', '.join(self.districts) or 'no district'} -> {self.path}")
 
 
 def fly(plan: FlightPlan, maps: dict[str, DistrictMap], out_dir: str | Path, *, overwrite: bool = False,
-        progress: Callable[[str, int, int], None] | None = None) -> FlightSummary:
+        progress: Callable[[str, int, int], None] | None = None, area=None) -> FlightSummary:
     """Render a flight into ``out_dir`` (see the module's docstring for its files).
 
     The folder is written beside itself under a temporary name and renamed when complete;
     an existing folder is replaced only with ``overwrite``, and only if it is a flight folder.
-    A path that passes over no district map is refused before anything is written.
+    A path that passes over no district map is refused before anything is written. With
+    ``area`` (a shapely geometry, lon/lat: where the maps can localize a frame), a frame whose
+    centre lies off it is marked ``outside`` in the truth and has no district.
     """
     out = Path(out_dir)
     if out.is_symlink():
@@ -423,6 +441,8 @@ def fly(plan: FlightPlan, maps: dict[str, DistrictMap], out_dir: str | Path, *, 
         raise FlightError(f"parent folder does not exist: {out.parent}")
     renderer = FrameRenderer(maps, plan.camera)
     poses = [replace(p, district=renderer.district_at(p.lon, p.lat)) for p in plan.poses()]
+    if area is not None:
+        poses = [p if area.contains(_point(p.lon, p.lat)) else replace(p, district=None, outside=True) for p in poses]
     if not any(p.district for p in poses):
         raise FlightError("the path passes over no district of the catalog: draw it over the query maps")
     readings = plan.readings(poses)
@@ -451,7 +471,7 @@ def fly(plan: FlightPlan, maps: dict[str, DistrictMap], out_dir: str | Path, *, 
         shutil.rmtree(tmp, ignore_errors=True)
     names = sorted({p.district for p in poses if p.district})
     return FlightSummary(out, len(poses), int(covered), min(plan.speed * poses[-1].time_s, path_length_m(plan.path)),
-                         poses[-1].time_s, names)
+                         poses[-1].time_s, names, sum(p.outside for p in poses))
 
 
 #: A frame's name in a flight folder (``frames/000012.png``): the files a flight owns there.
@@ -490,7 +510,7 @@ def _write_poses(path: Path, poses: list[FramePose], plan: FlightPlan) -> None:
               "properties": {"role": "path"}}]
     feats += [point_feature(p.lon, p.lat, {"frame": p.index, "image": p.image, "time_s": p.time_s,
                                            "altitude_m": p.altitude_m, "heading_deg": p.heading_deg,
-                                           "district": p.district}) for p in poses]
+                                           "district": p.district, "outside": p.outside}) for p in poses]
     atomic_write_text(path, dumps_json(feature_collection(feats)) + "\n")
 
 
@@ -512,6 +532,13 @@ class Flight:
 
     def image_path(self, k: int) -> Path:
         return self.root / self.readings[k].image
+
+    @property
+    def frame_px(self) -> int:
+        """The first frame's width (px), from its header."""
+        from geotiles.imaging import image_header_size
+
+        return image_header_size(self.image_path(0))[0]
 
 
 def read_flight(root: str | Path) -> Flight:
@@ -558,7 +585,8 @@ def read_flight(root: str | Path) -> Flight:
                 if (f.get("geometry") or {}).get("type") == "Point" and "image" in p:
                     lon, lat = f["geometry"]["coordinates"][:2]
                     by_image[p["image"]] = FramePose(int(p["frame"]), float(p["time_s"]), float(lon), float(lat),
-                                                     float(p["altitude_m"]), float(p["heading_deg"]), p.get("district"))
+                                                     float(p["altitude_m"]), float(p["heading_deg"]), p.get("district"),
+                                                     bool(p.get("outside", False)))
         except (OSError, UnicodeDecodeError, ValueError, TypeError, KeyError, AttributeError) as exc:
             raise FlightError(f"{poses} is damaged ({type(exc).__name__}: {exc}): it holds the flight's truth; fly it "
                               f"again, or move it away to track without errors in metres") from None

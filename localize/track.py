@@ -1,33 +1,42 @@
 """Tracking a flight: every frame localized from its image and the drone's readings, fused over time.
 
-A constant-velocity Kalman filter in a local metric plane (azimuthal equidistant about the
-first fix) follows the drone; it never sees the true poses.
+Filters in a local metric plane (azimuthal equidistant about the first answer) follow the
+drone; they never see the true poses. Between frames each filter moves by the *frame-to-frame
+motion* (:mod:`localize.motion`: the ground's shift between consecutive frames, turned by the
+heading and scaled by the altitude, with its covariance), or, where none is measured, by its
+velocity.
 
-* **Lost** (take-off, or after the filter lost its way): the frame is searched over the
-  districts the classifier's votes point to (every district without a classifier), at the
-  compass heading within its tolerance (:meth:`localize.locate.Locator.locate`). A confident
-  answer starts a tentative track; a second one within reach of it (the speed limit) starts
-  the filter, which is *confirming* until its searches have been good for ``quality_frames``
-  frames, then *tracking* (converged). The votes are the classifier's log-probabilities summed over the last few
-  frames, so one misclassified frame changes nothing.
-* **Tracking**: the filter predicts where the drone is; if a district's map holds the window
+* **Lost** (take-off, or after a track was lost): the frame is searched over the districts
+  the classifier's votes point to (every district without a classifier), at the compass
+  heading within its tolerance (:meth:`localize.locate.Locator.locate`). Each confident
+  answer (up to ``candidates`` of them, distinct places) agrees with a *hypothesis* (a filter
+  moved by the same motion) or starts one. The state is *tentative* while hypotheses wait.
+* A hypothesis that answers from frames of their own agree with (``confirm_score``), through the
+  measured motion between them (each scores its confidence, halved if not its frame's best),
+  and that no rival comes close to (``confirm_margin``), becomes the **track**, on probation:
+  it reports no position until its next ``probation_fixes`` searches around it were all fixes.
+  A look-alike that does not move with the drone never gathers the score.
+* **Tracking**: the track predicts where the drone is; if a district's store holds the window
   about that position, the frame is searched only there, within three standard deviations
-  (:meth:`~localize.locate.Locator.near`: one forward pass, no retrieval), at the compass
-  heading less its estimated bias. A confident answer inside the gate updates the filter and
-  the compass and altimeter biases (from the quadrant fit's heading and scale); anything
-  else leaves the prediction standing. Over ground no map covers, the filter coasts. When
-  its position is less certain than ``lost_sigma_m``, or ``max_misses`` searches in a row
-  found nothing (it may have locked onto a look-alike), it is lost again.
+  (:meth:`~localize.locate.Locator.near`), at the compass heading less its estimated bias. A
+  confident answer inside the gate is a *fix*: it updates the track, the compass bias and the
+  motion's calibration; anything else leaves the prediction standing (the track coasts on the
+  motion over water, changed fields and featureless ground, growing unsure with the distance
+  flown, ``drift_deg``). When its filter is less certain than ``lost_sigma_m``,
+  ``max_misses`` frames in a row gave no fix, or ``max_contradictions`` confident answers in
+  a row disagree with it, it is lost, and becomes a hypothesis again.
 
-A frame's district is the one whose map holds the filter's position (none between maps),
-or, when lost, the votes' best.
+Only a tracking frame has a position; its ``sigma_m`` adds ``shared_sigma_m`` to the filter's
+and its ``radius95_m`` is 2.45 times that. A frame's district is the one whose map holds the
+track's position (none between maps), or, when lost, the votes' best. The locator may be
+chosen per frame by its footprint (a callable, :class:`catalog.flights.FlightLocators`).
 """
 
 from __future__ import annotations
 
 import math
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
@@ -39,8 +48,12 @@ from geotiles.geodesy import geodesic_m
 from .errors import QueryError
 from .flight import Flight
 from .locate import Locator
+from .motion import Motion, MotionEstimator
 from .queries import gsd_from_camera, read_image
 from .search import Candidate
+
+#: The 95 % radius of a circular 2-D normal, in standard deviations (sqrt of chi2(2, 0.95)).
+RADIUS95 = 2.4477
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -50,29 +63,59 @@ class TrackOptions:
     Parameters
     ----------
     heading_tolerance_deg:
-        The compass error searched when lost (degrees either side of the reading).
+        The compass error searched when lost (degrees either side of the reading); also the
+        heading's standard error in the motion before the compass bias is learned.
     min_confidence:
-        A frame's answer counts as a fix at or above this confidence.
+        A lost frame's answer counts for a hypothesis at or above this confidence.
+    fix_confidence:
+        A tracking frame's answer, inside the track's gate, is a fix at or above this
+        confidence (the gate already rules out what lies far from the track).
     fix_sigma_m:
-        Standard error of a fix (m).
+        Standard error of a fully confident answer (m; see :meth:`Tracker.answer_sigma_m`).
     accel_mps2:
-        The drone's unmodelled acceleration (m/s^2): how fast the prediction grows unsure.
+        The drone's unmodelled acceleration (m/s^2): how fast a prediction without measured
+        motion grows unsure.
     max_speed_mps:
-        Two fixes farther apart than this speed allows are not the same flight.
+        The drone's top speed (m/s): bounds a new hypothesis's velocity and where the drone can
+        be found again after a track was lost.
     lost_sigma_m:
-        The filter is lost when its position's standard deviation exceeds this (m).
+        The track is lost when its filter's standard deviation exceeds this (m): its 95 %
+        radius stays near 50 m.
+    shared_sigma_m:
+        The part of the answers' error that consecutive answers share (the same ground, seen
+        alike), which fusing them does not average out (m): added to the filter's in the
+        reported ``sigma_m`` and ``radius95_m``.
+    drift_deg:
+        The heading error of the motion while the track coasts (degrees): its position grows
+        unsure by this angle's tangent times the distance flown since the last fix (the compass
+        bias wanders faster than fixes can learn it, and its error adds up along the way, where
+        the motion's own error grows as a random walk).
     max_search_m:
         The widest search around a prediction (m).
     max_misses:
-        Searches around the prediction in a row that find nothing before the filter is
-        dropped as lost (featureless ground finds nothing too: the filter coasts over it).
-    min_quality:
-        The filter is dropped as lost when the median confidence of the last ``quality_frames``
-        answers of its searches falls below this: a look-alike matches worse than the place
-        itself. A new filter is *confirming* until ``quality_frames`` answers have passed.
+        Frames in a row without a fix before the track is lost (it coasts on the motion until
+        then).
+    max_contradictions:
+        Confident answers in a row outside the track's gate before it is lost.
+    candidates:
+        Confident answers of a lost frame's search kept as hypotheses (best first).
+    confirm_score, confirm_margin:
+        A hypothesis becomes the track when the answers that agree with it score
+        ``confirm_score`` (each its confidence, halved for an answer not its frame's best) and
+        it leads every rival by ``confirm_margin``.
+    probation_fixes:
+        A new track reports no position until this many searches around it in a row were fixes
+        (one that is not drops it).
+    established_fixes:
+        A lost track bounds where the drone can be found again only if it had this many fixes.
+    hypotheses, hypothesis_s:
+        The most hypotheses kept, and how long one lasts without an answer agreeing (s).
     forget_s:
-        After a confirmed filter is lost, new answers must lie within the speed limit's reach
-        of where it was, for this long (s).
+        After a track is lost, new answers must lie within the speed limit's reach of where it
+        was, for this long (s).
+    motion, shift_sigma_px:
+        Measure the frame-to-frame motion (:mod:`localize.motion`), and its standard error in
+        frame pixels (a gimbal's jitter).
     votes:
         Frames whose district probabilities are summed.
     single_frame, single_every:
@@ -82,15 +125,26 @@ class TrackOptions:
 
     heading_tolerance_deg: float = 10.0
     min_confidence: float = 0.5
-    fix_sigma_m: float = 4.0
+    fix_confidence: float = 0.45
+    fix_sigma_m: float = 3.0
     accel_mps2: float = 0.5
     max_speed_mps: float = 60.0
-    lost_sigma_m: float = 120.0
+    lost_sigma_m: float = 20.0
+    shared_sigma_m: float = 6.0
+    drift_deg: float = 5.0
     max_search_m: float = 150.0
-    max_misses: int = 20
+    max_misses: int = 30
+    max_contradictions: int = 3
+    candidates: int = 3
+    confirm_score: float = 2.5
+    confirm_margin: float = 1.5
+    probation_fixes: int = 2
+    established_fixes: int = 10
+    hypotheses: int = 8
+    hypothesis_s: float = 15.0
     forget_s: float = 120.0
-    min_quality: float = 0.75
-    quality_frames: int = 8
+    motion: bool = True
+    shift_sigma_px: float = 1.5
     votes: int = 5
     single_frame: bool = False
     single_every: int = 1
@@ -98,25 +152,29 @@ class TrackOptions:
 
 @dataclass
 class FrameTrack:
-    """One frame of a tracked flight: the filter's position (None while lost), what was done
+    """One frame of a tracked flight: the track's position (None unless tracking), what was done
     (``search``: full, ``near``: around the prediction, ``coast``: no map under it), whether its
     answer was taken as a fix, and the truth and errors when known."""
 
     frame: int
     image: str
     time_s: float
-    state: str  # "lost", "tentative", "confirming" (a new filter), "tracking" (confirmed)
+    state: str  # "lost" (no hypothesis), "tentative" (hypotheses, none confirmed), "tracking"
     mode: str  # "search", "near", "coast"
-    fix: bool
-    lon: float | None
+    fix: bool  # the frame's answer updated the track
+    lon: float | None  # the track's position (tracking frames only)
     lat: float | None
-    sigma_m: float | None
+    sigma_m: float | None  # its standard deviation, the larger axis (m)
     district: str | None
-    confidence: float | None
+    confidence: float | None  # the frame's answer's
     heading_deg: float | None  # the heading the frame was searched at (or estimated)
     seconds: float
     answer_lon: float | None = None  # the frame's own answer (before fusion)
     answer_lat: float | None = None
+    radius95_m: float | None = None  # the 95 % radius of the track's position (m)
+    motion: bool = False  # whether the motion from the previous frame was measured
+    motion_ms: float | None = None  # its cost
+    hypotheses: int = 0  # hypotheses held after this frame (tentative)
     single: bool = False  # whether this frame was also searched on its own (single_frame)
     single_lon: float | None = None  # that search's answer
     single_lat: float | None = None
@@ -125,7 +183,9 @@ class FrameTrack:
     true_lon: float | None = None
     true_lat: float | None = None
     true_district: str | None = None
-    error_m: float | None = None
+    outside: bool = False  # the truth lies off the area where the maps can localize a frame
+    error_m: float | None = None  # the track's position to the truth (geodesic m)
+    answer_error_m: float | None = None  # the frame's answer to the truth
     single_error_m: float | None = None
 
     def to_dict(self) -> dict:
@@ -133,7 +193,8 @@ class FrameTrack:
 
 
 class _Filter:
-    """Constant-velocity Kalman filter, state (x, y, vx, vy) in metres and m/s."""
+    """Kalman filter, state (x, y, vx, vy) in metres and m/s, moved by the measured motion
+    (:meth:`move`) or its velocity (:meth:`predict`)."""
 
     def __init__(self, xy: np.ndarray, v: np.ndarray, sigma_m: float, sigma_v: float) -> None:
         self.x = np.array([xy[0], xy[1], v[0], v[1]], np.float64)
@@ -146,9 +207,20 @@ class _Filter:
         self.x = f @ self.x
         self.p = f @ self.p @ f.T + accel ** 2 * g @ g.T
 
+    def move(self, motion: Motion, dt: float) -> None:
+        """Move by a measured motion over ``dt`` seconds: the position by its vector, with its
+        covariance added; the velocity becomes the motion's."""
+        self.x[:2] += motion.vector
+        self.p[:2, :2] += motion.cov_m2
+        if dt > 0:
+            self.x[2:] = motion.vector / dt
+            self.p[2:, 2:] = motion.cov_m2 / dt ** 2
+            self.p[:2, 2:] = self.p[2:, :2] = 0.0
+
     @property
     def sigma_m(self) -> float:
-        return float(math.sqrt(max(self.p[0, 0], self.p[1, 1])))
+        """The position's standard deviation along its larger axis (m)."""
+        return float(math.sqrt(max(np.linalg.eigvalsh(self.p[:2, :2]))))
 
     def gate(self, z: np.ndarray, sigma: float) -> float:
         """Mahalanobis distance squared of a position fix."""
@@ -165,6 +237,20 @@ class _Filter:
         self.p = (np.eye(4) - k @ h) @ self.p
 
 
+@dataclass
+class _Hypothesis:
+    """Where the drone may be: a filter, the score of the answers that agreed with it, and when
+    the last did."""
+
+    filter: _Filter
+    score: float
+    last_s: float
+    last: Candidate
+
+
+#: The spread of fixes (m, RMS about their mean) the motion's calibration needs: answers on the
+#: same ground share errors of about 10 m, which over a 50 m spread would turn it by 10 degrees.
+CALIBRATION_SPREAD_M = 150.0
 #: Squared Mahalanobis distance a fix may lie from the prediction (99.9 % of a 2-D normal).
 GATE = 13.8
 
@@ -173,23 +259,34 @@ class Tracker:
     """Tracks a flight's frames against a :class:`~localize.locate.Locator`'s district stores
     (refinement on); see the module's docstring."""
 
-    def __init__(self, locator: Locator, options: TrackOptions | None = None) -> None:
-        if not locator.refine:
+    def __init__(self, locator: Locator | Callable[[float], Locator], options: TrackOptions | None = None) -> None:
+        #: picks each frame's locator by its footprint (ground metres across), when given one
+        self.choose = None if isinstance(locator, Locator) else locator
+        self.loc: Locator | None = locator if self.choose is None else None
+        if self.loc is not None and not self.loc.refine:
             raise QueryError("tracking needs refinement: give VGG16 stores with refinement cells")
-        self.loc = locator
         self.opt = options or TrackOptions()
         self._proj: Transformer | None = None
         self._inv: Transformer | None = None
-        self.filter: _Filter | None = None
-        self.tentative: tuple[float, np.ndarray] | None = None  # (time, xy) of a first confident answer
+        self.track: _Filter | None = None
+        self.hypotheses: list[_Hypothesis] = []
         self.compass_bias = 0.0  # degrees: compass reading minus the estimated heading
         self.altitude_scale = 1.0  # the true GSD over the altimeter's
+        self.learned = 0  # fixes the biases were learned from
         self.last_time: float | None = None
-        self.misses = 0
-        self.quality: deque[float] = deque(maxlen=self.opt.quality_frames)
-        self.confirmed = False  # the filter's last quality_frames searches were good enough
-        self.last_known: tuple[float, np.ndarray, float] | None = None  # (time, xy, sigma) of a lost confirmed filter
+        self.misses = self.contradictions = 0
+        self.probation = 0  # fixes a new track still needs before it reports positions
+        self.track_fixes = 0  # fixes since the track was confirmed
+        self.coast_m = 0.0  # metres flown since the track's last fix
+        self.last_known: tuple[float, np.ndarray, float] | None = None  # (time, xy, sigma) of a lost track
         self.votes: deque[np.ndarray] = deque(maxlen=self.opt.votes)
+        self.motion = MotionEstimator(self.opt.shift_sigma_px)
+        self.correction = complex(1.0, 0.0)  # turns and scales the measured motion (see _calibrate)
+        self.calibrated = False
+        self.odometry = complex(0.0, 0.0)  # the motion summed since the start, uncorrected (m east + i north)
+        self.odometry_pairs: deque[tuple[complex, complex]] = deque(maxlen=60)
+        #: why searches could not run (the frame too small for a store's window ...), and how often
+        self.refusals: Counter[str] = Counter()
 
     # -- coordinates ---------------------------------------------------------------------------
     def _xy(self, lon: float, lat: float) -> np.ndarray:
@@ -225,20 +322,67 @@ class Tracker:
     def _voted(self) -> str | None:
         return next(iter(self._ranked()), None)
 
-    def _search(self, image: np.ndarray, gsd_m: float, heading_deg: float | None, districts: list[str]) -> Candidate | None:
-        """A full search of the frame over ``districts``; its best refined answer (a district the
-        frame is too small for is skipped)."""
+    def _pick(self, footprint_m: float) -> bool:
+        """Take the locator for a frame covering ``footprint_m`` metres (with a chooser); True when
+        none fits it (the reason counted in :attr:`refusals`)."""
+        if self.choose is None:
+            return False
+        try:
+            loc = self.choose(footprint_m)
+        except QueryError as exc:
+            self.refusals[str(exc)] += 1
+            return True
+        if not loc.refine:
+            raise QueryError("tracking needs refinement: give VGG16 stores with refinement cells")
+        self.loc = loc
+        return False
+
+    def search(self, image: np.ndarray, gsd_m: float, heading_deg: float | None, districts: list[str]) -> list[Candidate]:
+        """A full search of the frame over ``districts``: its refined answers, best first (a
+        district the frame is too small for is skipped)."""
         found: list[Candidate] = []
         tol = self.opt.heading_tolerance_deg if heading_deg is not None else 0.0
         for d in districts:
             try:
                 found += self.loc.locate(image, gsd_m, heading_deg, heading_tolerance_deg=tol, districts=[d])
-            except QueryError:
-                continue
-        refined = [c for c in found if c.refined]
-        return max(refined, key=lambda c: c.support) if refined else None
+            except QueryError as exc:
+                self.refusals[str(exc)] += 1
+        return sorted((c for c in found if c.refined), key=lambda c: -c.support)
 
     # -- one frame -----------------------------------------------------------------------------
+    def _motion(self, image: np.ndarray, heading_deg: float | None, gsd_m: float) -> Motion | None:
+        """The motion from the last frame, turned and scaled by the calibration (:meth:`_calibrate`);
+        its heading error is the compass tolerance and its scale error 6 % until calibrated."""
+        c = self.correction
+        # the compass bias wanders and the fixes it is learned from share errors: 5 degrees left
+        sigmas = (5.0, 0.04) if self.calibrated else (self.opt.heading_tolerance_deg, 0.06)
+        heading = None if heading_deg is None else (heading_deg - math.degrees(np.angle(c))) % 360.0
+        m = self.motion.step(image, heading, gsd_m * abs(c), *sigmas)
+        if m is None:
+            self.odometry_pairs.clear()  # the odometry has a gap: start the pairs again
+        else:
+            v = complex(m.east_m, m.north_m) / c  # as the uncorrected compass and altimeter measure it
+            self.odometry += v
+        return m
+
+    def _calibrate(self, answer: Candidate) -> None:
+        """Learn how the compass turns and the altimeter scales the motion: a fix's position beside
+        the odometry summed to its frame; over fixes spanning CALIBRATION_SPREAD_M of flight (RMS about
+        their mean), the turn and scale that best map the odometry onto the fixes (least squares,
+        one complex number; turn within +-20 degrees, scale within 0.8-1.25)."""
+        z = self._xy(answer.lon, answer.lat)
+        self.odometry_pairs.append((self.odometry, complex(z[0], z[1])))
+        if len(self.odometry_pairs) < 5:
+            return
+        o, x = (np.array(v) for v in zip(*self.odometry_pairs))
+        do, dx = o - o.mean(), x - x.mean()
+        spread = float(np.sum(np.abs(do) ** 2))
+        if spread < len(o) * CALIBRATION_SPREAD_M ** 2:
+            return
+        c = complex(np.sum(np.conj(do) * dx) / spread)
+        if abs(math.degrees(np.angle(c))) <= 20 and 0.8 <= abs(c) <= 1.25:
+            self.correction, self.calibrated = c, True
+
     def step(self, image: np.ndarray, time_s: float, heading_deg: float | None, altitude_m: float, fov_deg: float,
              frame: int = 0, name: str = "") -> FrameTrack:
         """Track one frame (RGB (H, W, 3) uint8) from its readings: compass ``heading`` (degrees,
@@ -248,102 +392,153 @@ class Tracker:
         gsd_m = gsd_from_camera(altitude_m, fov_deg, image.shape[1])
         dt = 0.0 if self.last_time is None else time_s - self.last_time
         self.last_time = time_s
-        if self.filter is not None:
-            self.filter.predict(dt, opt.accel_mps2)
-            if self.filter.sigma_m > opt.lost_sigma_m:
-                self._drop(time_s)
-        if self.tentative is not None and time_s - self.tentative[0] > 10.0:
-            self.tentative = None
-        if self.filter is not None:
+        motion, motion_ms = None, None
+        if opt.motion:
+            t1 = time.perf_counter()
+            motion = self._motion(image, heading_deg, gsd_m)
+            motion_ms = 1000 * (time.perf_counter() - t1)
+        unsearchable = self._pick(gsd_m * image.shape[1])
+        for f in [self.track] + [h.filter for h in self.hypotheses]:
+            if f is None:
+                continue
+            if motion is not None:
+                f.move(motion, dt)
+            else:
+                f.predict(dt, opt.accel_mps2)
+        if self.track is not None:  # coasting since its last fix: the drift adds up (see drift_deg)
+            k = math.tan(math.radians(opt.drift_deg))
+            before = self.coast_m
+            self.coast_m += float(np.hypot(*motion.vector)) if motion is not None else float(
+                np.hypot(*self.track.x[2:])) * dt
+            self.track.p[:2, :2] += np.eye(2) * k ** 2 * (self.coast_m ** 2 - before ** 2)
+        self.hypotheses = [h for h in self.hypotheses if time_s - h.last_s <= opt.hypothesis_s
+                           and h.filter.sigma_m <= 4 * opt.lost_sigma_m]
+        if self.track is not None and self.track.sigma_m > opt.lost_sigma_m:
+            self._drop(time_s, None)
+        if unsearchable:  # no store fits this frame: the filters moved, nothing is searched
+            mode, fix, answer = "coast", False, None
+        elif self.track is not None:
             mode, fix, answer = self._tracking_step(image, gsd_m, heading_deg, time_s)
         else:
             mode, fix, answer = self._lost_step(image, gsd_m, heading_deg, time_s)
-        if self.filter is not None:
-            state = "tracking" if self.confirmed else "confirming"
-            lon, lat = self._lonlat(self.filter.x[:2])
-            sigma = self.filter.sigma_m
-            district = self.loc.covering(lon, lat) or self._inside(lon, lat)
+        out = FrameTrack(
+            frame=frame, image=name, time_s=time_s, state="lost", mode=mode, fix=fix, lon=None, lat=None,
+            sigma_m=None, district=None, confidence=None if answer is None else answer.confidence,
+            heading_deg=None if answer is None else answer.heading_deg, seconds=0.0,
+            answer_lon=None if answer is None else answer.lon, answer_lat=None if answer is None else answer.lat,
+            motion=motion is not None, motion_ms=motion_ms, hypotheses=len(self.hypotheses))
+        if self.track is not None and not self.probation:
+            out.state = "tracking"
+            out.lon, out.lat = self._lonlat(self.track.x[:2])
+            out.sigma_m = math.hypot(self.track.sigma_m, opt.shared_sigma_m)
+            out.radius95_m = RADIUS95 * out.sigma_m
+            out.district = None if self.loc is None else (self.loc.covering(out.lon, out.lat)
+                                                          or self._inside(out.lon, out.lat))
         else:
-            state = "tentative" if self.tentative is not None else "lost"
-            lon = lat = sigma = None
+            out.state = "tentative" if self.hypotheses or self.track is not None else "lost"
+            out.fix = False  # a track on probation takes answers, but vouches for none yet
             # a confident answer names its district; else the classifier's votes
-            district = answer.district if self._counts(answer) else self._voted()
-        return FrameTrack(
-            frame=frame, image=name, time_s=time_s, state=state, mode=mode, fix=fix, lon=lon, lat=lat,
-            sigma_m=sigma, district=district, confidence=None if answer is None else answer.confidence,
-            heading_deg=None if answer is None else answer.heading_deg, seconds=time.perf_counter() - t0,
-            answer_lon=None if answer is None else answer.lon, answer_lat=None if answer is None else answer.lat)
+            out.district = answer.district if self._counts(answer) else None if self.loc is None else self._voted()
+        out.seconds = time.perf_counter() - t0
+        return out
 
     def _tracking_step(self, image: np.ndarray, gsd_m: float, heading_deg: float | None,
                        time_s: float) -> tuple[str, bool, Candidate | None]:
-        """A frame while the filter holds: searched near its prediction ("near") when a store
-        covers it, else the filter coasts ("coast"); returns (mode, fix, answer)."""
+        """A frame while the track holds: searched near its prediction ("near") when a store
+        covers it, else the track coasts ("coast"); returns (mode, fix, answer)."""
         opt = self.opt
-        lon, lat = self._lonlat(self.filter.x[:2])
+        lon, lat = self._lonlat(self.track.x[:2])
         district = self.loc.covering(lon, lat)
         if district is None:
             return "coast", False, None
-        radius = min(3 * self.filter.sigma_m + 10.0, opt.max_search_m)
+        radius = min(3 * self.track.sigma_m + 10.0, opt.max_search_m)
         answer, fix = None, False
         if heading_deg is not None:  # the near search turns the image by its heading: none, no search
             h = (heading_deg - self.compass_bias) % 360.0
             try:
                 answer = self.loc.near(image, gsd_m * self.altitude_scale, h, district, lon, lat, radius)
-            except QueryError:  # the image cannot hold the store's window at this heading
-                answer = None
-        if self._counts(answer):
+            except QueryError as exc:  # the image cannot hold the store's window at this heading
+                self.refusals[str(exc)] += 1
+        if self._counts(answer, opt.fix_confidence):
             z = self._xy(answer.lon, answer.lat)
-            if self.filter.gate(z, opt.fix_sigma_m) <= GATE:
-                self.filter.update(z, opt.fix_sigma_m)
+            sigma = self.answer_sigma_m(answer)
+            if self.track.gate(z, sigma) <= GATE:
+                self.track.update(z, sigma)
                 fix = True
-                self._learn(answer, heading_deg)
+                if not self.probation:  # the biases are learnt from a track that has shown itself
+                    self._learn(answer, heading_deg)
+                    self._calibrate(answer)
+        contradicted = not fix and self._counts(answer)
         self.misses = 0 if fix else self.misses + 1
-        if answer is not None and answer.confidence is not None:
-            self.quality.append(answer.confidence)
-        # judged from half the window on, so a look-alike is dropped soon after take-off
-        poor = 2 * len(self.quality) >= self.quality.maxlen and float(np.median(self.quality)) < opt.min_quality
-        if self.misses >= opt.max_misses or poor:
-            self._drop(time_s)
-        elif len(self.quality) == self.quality.maxlen:
-            self.confirmed = True
+        self.contradictions = self.contradictions + 1 if contradicted else 0
+        self.track_fixes += fix
+        if fix:
+            self.coast_m = 0.0
+        if self.probation and not fix:  # a new track must show itself at once
+            self._drop(time_s, answer)
+        elif self.probation:
+            self.probation -= 1
+        elif self.misses >= opt.max_misses or self.contradictions >= opt.max_contradictions:
+            self._drop(time_s, answer)
         return "near", fix, answer
 
     def _lost_step(self, image: np.ndarray, gsd_m: float, heading_deg: float | None,
                    time_s: float) -> tuple[str, bool, Candidate | None]:
-        """A frame with no filter ("search"): the classifier's districts searched whole; two
-        answers that agree in time and place start the filter. Returns (mode, fix, answer)."""
+        """A frame with no track ("search"): the classifier's districts searched whole; each
+        confident answer agrees with a hypothesis or starts one; a hypothesis enough answers
+        agree with becomes the track, on probation. Returns (mode, fix, answer)."""
         opt = self.opt
-        answer = self._search(image, gsd_m * self.altitude_scale, heading_deg, self._vote(image))
-        z = self._xy(answer.lon, answer.lat) if answer is not None else None
-        if not (self._counts(answer) and self._reachable(z, time_s)):
+        found = self.search(image, gsd_m * self.altitude_scale, heading_deg, self._vote(image))
+        answer = found[0] if found else None
+        taken: set[int] = set()
+        counted = [c for c in found if self._counts(c)][:opt.candidates]
+        for c in counted:
+            z = self._xy(c.lon, c.lat)
+            if not self._reachable(z, time_s):
+                continue
+            weight = float(c.confidence) * (1.0 if c is found[0] else 0.5)
+            sigma = self.answer_sigma_m(c)
+            fits = [(h.filter.gate(z, sigma), k) for k, h in enumerate(self.hypotheses) if k not in taken]
+            g, k = min(fits, default=(math.inf, -1))
+            if g <= GATE:
+                h = self.hypotheses[k]
+                h.filter.update(z, sigma)
+                h.score, h.last_s, h.last = h.score + weight, time_s, c
+                taken.add(k)
+            else:  # its velocity is unknown (the motion moves it)
+                f = _Filter(z, np.zeros(2), sigma, opt.max_speed_mps / 2)
+                self.hypotheses.append(_Hypothesis(f, weight, time_s, c))
+                taken.add(len(self.hypotheses) - 1)
+        self.hypotheses = sorted(self.hypotheses, key=lambda h: (-h.score, -h.last_s))[:opt.hypotheses]
+        if not self.hypotheses:
             return "search", False, answer
-        if self.tentative is None:
-            self.tentative = (time_s, z)
-            self._learn(answer, heading_deg)
-            return "search", False, answer
-        t1, z1 = self.tentative
-        span = max(time_s - t1, 1e-3)
-        if np.linalg.norm(z - z1) > opt.max_speed_mps * span + 3 * opt.fix_sigma_m:
-            self.tentative = (time_s, z)
-            return "search", False, answer
-        self.filter = _Filter(z, (z - z1) / span, opt.fix_sigma_m,
-                              math.sqrt(2) * opt.fix_sigma_m / span + opt.accel_mps2)
-        self.tentative, self.misses, self.confirmed = None, 0, False
-        self.quality.clear()
-        self._learn(answer, heading_deg)
-        return "search", True, answer
+        best, rival = self.hypotheses[0], max((h.score for h in self.hypotheses[1:]), default=0.0)
+        if best.score >= opt.confirm_score and best.score - rival >= opt.confirm_margin and best.last_s == time_s:
+            self.track, self.misses, self.contradictions = best.filter, 0, 0
+            self.probation, self.track_fixes, self.coast_m = opt.probation_fixes, 0, 0.0
+            self.hypotheses = []
+            return "search", False, best.last
+        return "search", False, answer
 
-    def _drop(self, time_s: float) -> None:
-        """Lose the filter; a confirmed one leaves where it was, which bounds where the drone
-        can be found again (:meth:`_reachable`)."""
-        if self.confirmed and self.filter is not None:
-            self.last_known = (time_s, self.filter.x[:2].copy(), self.filter.sigma_m)
-        self.filter, self.misses, self.confirmed = None, 0, False
-        self.quality.clear()
+    def answer_sigma_m(self, answer: Candidate) -> float:
+        """An answer's standard error (m): ``fix_sigma_m`` at confidence 1, growing as the
+        confidence falls (ten times at 0; a less confident answer misses by more)."""
+        return self.opt.fix_sigma_m * (1.0 + 9.0 * (1.0 - float(answer.confidence or 0.0)))
+
+    def _drop(self, time_s: float, answer: Candidate | None) -> None:
+        """Lose the track. One that held (``established_fixes`` fixes) bounds where the drone can
+        be found again (:meth:`_reachable`) and stays as a hypothesis that answers may confirm
+        again; one that failed its probation is forgotten."""
+        if self.track is not None and not self.probation:
+            if self.track_fixes >= self.opt.established_fixes:
+                self.last_known = (time_s, self.track.x[:2].copy(), self.track.sigma_m)
+            if answer is not None:
+                self.hypotheses.append(_Hypothesis(self.track, 1.0, time_s, answer))
+        self.track, self.misses, self.contradictions, self.probation = None, 0, 0, 0
 
     def _reachable(self, z: np.ndarray, time_s: float) -> bool:
         """Whether a position (local metres) can be reached at the speed limit from where a
-        confirmed filter was lost (always, with no such filter, or after ``forget_s``)."""
+        lost track was (always, with no such track, or after ``forget_s``)."""
         if self.last_known is None:
             return True
         t, xy, sigma = self.last_known
@@ -352,10 +547,12 @@ class Tracker:
             return True
         return float(np.linalg.norm(z - xy)) <= self.opt.max_speed_mps * (time_s - t) + 3 * sigma + 50.0
 
-    def _counts(self, answer: Candidate | None) -> bool:
-        """Whether an answer is a fix: confident, and not on the edge of where its map's windows fit."""
-        return (answer is not None and answer.confidence is not None
-                and answer.confidence >= self.opt.min_confidence and self.loc.inland(answer))
+    def _counts(self, answer: Candidate | None, min_confidence: float | None = None) -> bool:
+        """Whether an answer counts: at least ``min_confidence`` confident (default the options'),
+        and not on the edge of where its map's windows fit."""
+        least = self.opt.min_confidence if min_confidence is None else min_confidence
+        return (answer is not None and answer.confidence is not None and answer.confidence >= least
+                and self.loc.inland(answer))
 
     def _inside(self, lon: float, lat: float) -> str | None:
         """The district whose map holds (lon, lat), even where no whole window fits."""
@@ -370,6 +567,7 @@ class Tracker:
     def _learn(self, answer: Candidate, heading_deg: float | None) -> None:
         """The compass bias and the altimeter's scale, from a fix's estimated heading and scale
         (a running mean, so one poor estimate moves them little)."""
+        self.learned += 1
         if heading_deg is not None and answer.heading_deg is not None:
             bias = (heading_deg - answer.heading_deg + 180) % 360 - 180
             self.compass_bias += 0.3 * ((bias - self.compass_bias + 180) % 360 - 180)
@@ -378,13 +576,16 @@ class Tracker:
             self.altitude_scale = float(np.clip(self.altitude_scale * answer.scale ** 0.5, 0.8, 1.25))
 
 
-def track_flight(flight: Flight, locator: Locator, options: TrackOptions | None = None,
-                 progress: Callable[[str, int, int], None] | None = None) -> list[FrameTrack]:
-    """Track every frame of a flight folder (see :class:`Tracker`); with ``single_frame``, each
+def track_flight(flight: Flight, locator: Locator | Callable[[float], Locator], options: TrackOptions | None = None,
+                 progress: Callable[[str, int, int], None] | None = None,
+                 tracker: Tracker | None = None) -> list[FrameTrack]:
+    """Track every frame of a flight folder (see :class:`Tracker`: ``locator`` may pick a locator by
+    each frame's footprint; ``tracker``, if given, is used:
+    its :attr:`Tracker.refusals` say which searches could not run); with ``single_frame``, each
     frame is also localized on its own. Errors are geodesic metres to the true poses, when the
     folder holds them."""
     opt = options or TrackOptions()
-    tracker = Tracker(locator, opt)
+    tracker = tracker or Tracker(locator, opt)
     solo = Tracker(locator, TrackOptions(**{**asdict(opt), "votes": 1})) if opt.single_frame else None
     out = []
     n = len(flight.readings)
@@ -395,21 +596,31 @@ def track_flight(flight: Flight, locator: Locator, options: TrackOptions | None 
         if solo is not None and k % max(1, opt.single_every) == 0:
             ft.single = True
             gsd_m = gsd_from_camera(r.altitude_m, r.fov_deg, image.shape[1])
-            c = solo._search(image, gsd_m, heading_deg, solo._vote(image))
+            skip = solo._pick(gsd_m * image.shape[1])
+            c = None if skip else next(iter(solo.search(image, gsd_m, heading_deg, solo._vote(image))), None)
             if c is not None:
                 ft.single_lon, ft.single_lat, ft.single_district = c.lon, c.lat, c.district
                 ft.single_confidence = c.confidence
         if flight.truth is not None:
-            p = flight.truth[k]
-            ft.true_lon, ft.true_lat, ft.true_district = p.lon, p.lat, p.district
-            if ft.lon is not None:
-                ft.error_m = float(geodesic_m(p.lon, p.lat, ft.lon, ft.lat))
-            if ft.single_lon is not None:
-                ft.single_error_m = float(geodesic_m(p.lon, p.lat, ft.single_lon, ft.single_lat))
+            add_truth(ft, flight.truth[k])
         out.append(ft)
         if progress:
             progress("frames", k + 1, n)
     return out
+
+
+def add_truth(ft: FrameTrack, pose) -> None:
+    """Put a frame's true pose (:class:`localize.flight.FramePose`) and its errors (geodesic m) on it."""
+    ft.true_lon, ft.true_lat, ft.true_district = pose.lon, pose.lat, pose.district
+    ft.outside = pose.outside
+    for attr, lon, lat in (("error_m", ft.lon, ft.lat), ("answer_error_m", ft.answer_lon, ft.answer_lat),
+                           ("single_error_m", ft.single_lon, ft.single_lat)):
+        if lon is not None:
+            setattr(ft, attr, float(geodesic_m(pose.lon, pose.lat, lon, lat)))
+
+
+#: A position this far from the truth (m) is a wrong fix.
+WRONG_M = 50.0
 
 
 @dataclass
@@ -417,14 +628,17 @@ class TrackSummary:
     """Figures of a tracked flight (errors in geodesic metres, when the truth is known)."""
 
     frames: int
-    tracked: int  # frames with a filter position
+    tracked: int  # frames with a position (tracking)
     fixes: int
-    converged_at: int | None  # first frame of the filter
+    converged_at: int | None  # first tracking frame
     district_accuracy: float | None
-    error_m: dict[str, float] = field(default_factory=dict)  # median, p90, max after convergence
+    error_m: dict[str, float] = field(default_factory=dict)  # of every position from convergence on
+    district_accuracy_after: float | None = None  # from convergence on, frames over a map
+    wrong: int | None = None  # positions and fixes more than WRONG_M off
+    coverage95: float | None = None  # share of positions whose radius95_m holds the truth
     single_error_m: dict[str, float] = field(default_factory=dict)
     single_district_accuracy: float | None = None
-    seconds_per_frame: dict[str, float] = field(default_factory=dict)  # by mode
+    seconds_per_frame: dict[str, float] = field(default_factory=dict)  # by mode, and the motion's
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -435,25 +649,30 @@ def _figures(errors: list[float]) -> dict[str, float]:
     if not len(e):
         return {}
     return {"n": len(e), "median": float(np.median(e)), "p90": float(np.percentile(e, 90)),
-            "max": float(e.max()), "within_10m": float(np.mean(e <= 10)), "within_25m": float(np.mean(e <= 25)),
-            "within_50m": float(np.mean(e <= 50))}
+            "p95": float(np.percentile(e, 95)), "max": float(e.max()), "within_10m": float(np.mean(e <= 10)),
+            "within_25m": float(np.mean(e <= 25)), "within_50m": float(np.mean(e <= WRONG_M))}
 
 
 def summarize(frames: list[FrameTrack]) -> TrackSummary:
     """The figures of a tracked flight: district accuracy per frame (the truth's district, or
-    none between maps), and, from the first frame of a confirmed filter on, the errors of the
-    frames the filter vouches for (state ``tracking``); ``tracked_share`` says how many of the
-    frames from there on those are, and ``any_position`` gives the errors of every position
-    reported from there on (confirming filters included)."""
+    none between maps); from the first tracking frame on, the errors of every position (and
+    ``tracked_share``, the share of frames from there on that have one); the wrong positions
+    and fixes (more than :data:`WRONG_M` off) over the whole flight; the share of positions
+    whose 95 % radius holds the truth."""
     start = next((f.frame for f in frames if f.state == "tracking"), None)
     known = [f for f in frames if f.true_lon is not None]
     acc = float(np.mean([f.district == f.true_district for f in known])) if known else None
     after = [f for f in frames if start is not None and f.frame >= start]
     errors: dict = {}
-    if known and after:
-        errors = _figures([f.error_m for f in after if f.state == "tracking"])
-        errors["tracked_share"] = float(np.mean([f.state == "tracking" for f in after]))
-        errors["any_position"] = _figures([f.error_m for f in after if f.error_m is not None])
+    wrong = coverage = None
+    if known:
+        errors = _figures([f.error_m for f in after])
+        if after:
+            errors["tracked_share"] = float(np.mean([f.lon is not None for f in after]))
+        wrong = sum((f.error_m is not None and f.error_m > WRONG_M)
+                    or (f.fix and f.answer_error_m is not None and f.answer_error_m > WRONG_M) for f in known)
+        held = [f for f in known if f.error_m is not None and f.radius95_m is not None]
+        coverage = float(np.mean([f.error_m <= f.radius95_m for f in held])) if held else None
     tried = [f for f in known if f.single]
     single = _figures([f.single_error_m for f in tried]) if tried else {}
     if tried:
@@ -464,5 +683,10 @@ def summarize(frames: list[FrameTrack]) -> TrackSummary:
         t = [f.seconds for f in frames if f.mode == mode]
         if t:
             secs[mode] = float(np.mean(t))
+    ms = [f.motion_ms for f in frames if f.motion_ms is not None]
+    if ms:
+        secs["motion"] = float(np.mean(ms)) / 1000
+    over = [f for f in after if f.true_district is not None]
+    acc_after = float(np.mean([f.district == f.true_district for f in over])) if over else None
     return TrackSummary(len(frames), sum(f.lon is not None for f in frames), sum(f.fix for f in frames), start, acc,
-                        errors, single, sacc, secs)
+                        errors, acc_after, wrong, coverage, single, sacc, secs)

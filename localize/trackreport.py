@@ -1,7 +1,9 @@
 """A tracked flight's files: the track as GeoJSON, a CSV per frame, an error plot and a map.
 
-``TRACK.geojson`` holds the estimated track as a LineString (frames the filter held) and
-one Point per frame with its figures (``error_m`` when the truth is known);
+``TRACK.geojson`` holds the estimated track as a LineString (the tracking frames) and one
+feature per frame with its figures (``error_m`` when the truth is known): a Point at the
+track's position for a tracking frame, no geometry for any other (its answer, if any, stays
+in the properties as ``answer_lon``/``answer_lat``: it is no position);
 ``TRACK.csv`` the same per frame; ``TRACK-errors.png`` the error (and confidence) over
 time, single-frame answers beside the fused ones; ``TRACK-map.png`` the true and estimated
 tracks over the reference maps, with each district's outline; ``TRACK-summary.json`` the
@@ -25,18 +27,18 @@ from .track import FrameTrack, TrackSummary
 
 
 def track_geojson(frames: list[FrameTrack]) -> dict:
-    """The track (LineString of the filter's positions) and one Point per frame (RFC 7946)."""
+    """The track (LineString of the tracking frames' positions) and one feature per frame (RFC
+    7946): a Point where the frame has a position, else no geometry."""
     line = [[f.lon, f.lat] for f in frames if f.lon is not None]
     feats = []
     if len(line) >= 2:
         feats.append({"type": "Feature", "geometry": {"type": "LineString", "coordinates": line},
                       "properties": {"role": "track", "frames": len(line)}})
     for f in frames:
-        lon, lat = (f.lon, f.lat) if f.lon is not None else (f.answer_lon, f.answer_lat)
-        if lon is None:
+        if f.lon is None:
             feats.append({"type": "Feature", "geometry": None, "properties": f.to_dict()})
         else:
-            feats.append(point_feature(lon, lat, f.to_dict()))
+            feats.append(point_feature(f.lon, f.lat, f.to_dict()))
     return feature_collection(feats)
 
 
@@ -109,6 +111,46 @@ def plot_errors(frames: list[FrameTrack], path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def plot_reliability(frames: list[FrameTrack], path: Path, title: str) -> None:
+    """Whether the accuracy means what it says, as PNG: each position's error against its 95 %
+    radius (points below the diagonal are held), and, by the frame's answer confidence, the
+    share of positions held and the share of answers within 25 m."""
+    from geotiles.imaging import pyplot
+
+    plt = pyplot()
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4), dpi=110)
+    held = [f for f in frames if f.error_m is not None and f.radius95_m is not None]
+    if held:
+        r = np.array([f.radius95_m for f in held])
+        e = np.array([f.error_m for f in held])
+        a.loglog(r, np.maximum(e, 0.1), ".", ms=4, color="tab:blue")
+        lim = [max(0.1, min(r.min(), e.min()) / 2), max(r.max(), e.max()) * 2]
+        a.plot(lim, lim, "-", color="0.5", lw=1)
+        a.set_title(f"{np.mean(e <= r):.0%} of {len(held)} positions within their 95 % radius", fontsize=9)
+    a.set_xlabel("95 % radius (m)")
+    a.set_ylabel("error (m, geodesic)")
+    a.grid(alpha=0.3)
+    answered = [f for f in frames if f.confidence is not None and f.answer_error_m is not None]
+    if answered:
+        c = np.array([f.confidence for f in answered])
+        ok = np.array([f.answer_error_m <= 25 for f in answered])
+        edges = np.linspace(0, 1, 6)
+        k = np.clip(np.digitize(c, edges) - 1, 0, len(edges) - 2)
+        mids = (edges[:-1] + edges[1:]) / 2
+        share = [ok[k == i].mean() if (k == i).any() else np.nan for i in range(len(mids))]
+        b.bar(mids, share, width=0.18, color="tab:orange")
+        for x, i in zip(mids, range(len(mids))):
+            b.text(x, 0.02, str(int((k == i).sum())), ha="center", fontsize=8)
+    b.set_ylim(0, 1.05)
+    b.set_xlabel("answer confidence")
+    b.set_ylabel("answers within 25 m (count at the foot)")
+    b.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
 def plot_map(frames: list[FrameTrack], maps: dict[str, str | Path], path: Path, title: str,
              max_px: int = 400) -> None:
     """The true and estimated tracks over the reference maps (Web Mercator metres), with
@@ -160,11 +202,11 @@ def _save(fig, path: Path) -> None:
 
 def track_outputs(output: str | Path) -> list[Path]:
     """The files :func:`write_track` writes for ``output`` (a ``.geojson`` path): it, and beside it
-    ``.csv``, ``-errors.png``, ``-map.png`` and ``-summary.json``."""
+    ``.csv``, ``-errors.png``, ``-map.png``, ``-summary.json`` and ``-reliability.png``."""
     out = Path(output)
     stem = out.with_suffix("")
     return [out, stem.with_suffix(".csv"), Path(f"{stem}-errors.png"), Path(f"{stem}-map.png"),
-            Path(f"{stem}-summary.json")]
+            Path(f"{stem}-summary.json"), Path(f"{stem}-reliability.png")]
 
 
 def write_track(frames: list[FrameTrack], summary: TrackSummary, output: str | Path,
@@ -179,5 +221,6 @@ def write_track(frames: list[FrameTrack], summary: TrackSummary, output: str | P
     plot_errors(frames, paths[2], title)
     plot_map(frames, maps, paths[3], title)
     atomic_write_text(paths[4], dumps_json(summary.to_dict(), indent=2) + "\n")
+    plot_reliability(frames, paths[5], title)
     return paths
 

@@ -62,10 +62,11 @@ def fly_cmd(root, path_file, random_path, altitude, fov, size_px, frames, speed,
     check_not_input(flight_files(out_dir), [path_file, *cat.files()])
     maps = query_maps(cat)
     try:
-        path = read_path(path_file) if path_file else make_path(maps, np.random.default_rng([seed, 0]))
+        area = cat.flight_area()
+        path = read_path(path_file) if path_file else make_path(maps, np.random.default_rng([seed, 0]), area=area)
         plan = FlightPlan(path=path, frames=frames, speed_mps=speed, rate_hz=rate, camera=camera,
                           faults=Faults.none() if no_faults else Faults(), seed=seed)
-        s = fly(plan, maps, out_dir, overwrite=overwrite, progress=progress_printer(quiet))
+        s = fly(plan, maps, out_dir, overwrite=overwrite, progress=progress_printer(quiet), area=area)
     finally:
         for m in maps.values():
             m.close()
@@ -96,14 +97,20 @@ def track_cmd(flight_dir, root, refine, heading_tolerance_deg, min_confidence, s
     from geotiles.files import check_not_input, check_output_path
     from localize.backbones import load_backbone
     from localize.classifier import DistrictClassifier
-    from localize.featurestore import FeatureStore
+    from localize.errors import FlightError
     from localize.flight import flight_files, read_flight
-    from localize.locate import Locator
-    from localize.track import TrackOptions, summarize, track_flight
+    from localize.queries import gsd_from_camera
+    from localize.track import Tracker, TrackOptions, summarize, track_flight
     from localize.trackreport import track_outputs, write_track
 
     from ..build import INDEX_PARAMS
-    from ..flights import classifier_path, reference_maps, store_paths
+    from ..flights import (
+        FlightLocators,
+        choose_stores,
+        classifier_path,
+        reference_maps,
+        store_windows,
+    )
     from ..store import DistrictCatalog
 
     check_output_path(output, overwrite)
@@ -116,19 +123,27 @@ def track_cmd(flight_dir, root, refine, heading_tolerance_deg, min_confidence, s
     check_not_input(outputs, [*flight_files(flight_dir), *cat.files()])
     maps = reference_maps(cat)  # checked before the work: a map gone is one line now, not after every frame
     flight = read_flight(flight_dir)
-    stores = [FeatureStore(p) for p in store_paths(cat).values()]
+    # each frame's footprint picks each district's store; frames no store fits are refused up front
+    windows = store_windows(cat)
+    choose_stores(windows, max(gsd_from_camera(r.altitude_m, r.fov_deg, 1) for r in flight.readings) * flight.frame_px)
     model = classifier_path(cat)
     clf = DistrictClassifier.load(model) if model else None
     opts = TrackOptions(heading_tolerance_deg=heading_tolerance_deg, min_confidence=min_confidence,
                         single_frame=single_frame)
-    with Locator(stores, load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"]), clf, refine=True,
-                 fine=refine) as loc:
-        frames = track_flight(flight, loc, opts, progress=progress_printer(quiet))
+    backbone = load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"])
+    with FlightLocators(cat, backbone, clf, refine=True, fine=refine) as locators:
+        tracker = Tracker(locators, opts)
+        frames = track_flight(flight, locators, opts, progress=progress_printer(quiet), tracker=tracker)
+    if tracker.refusals and all(f.confidence is None for f in frames):
+        raise FlightError(f"no frame could be searched: {tracker.refusals.most_common(1)[0][0]}")
+    for why, n in tracker.refusals.most_common():
+        click.echo(f"warning: {n} searches skipped: {why}", err=True)
     summary = summarize(frames)
     write_track(frames, summary, output, maps)
     click.echo(dumps_json({k: v for k, v in summary.to_dict().items()
-                           if k in ("frames", "tracked", "fixes", "converged_at", "district_accuracy", "error_m",
-                                    "single_error_m", "seconds_per_frame")}))
+                           if k in ("frames", "tracked", "fixes", "converged_at", "district_accuracy",
+                                    "district_accuracy_after", "error_m",
+                                    "wrong", "coverage95", "single_error_m", "seconds_per_frame")}))
 
 
 COMMANDS = (fly_cmd, track_cmd)

@@ -14,6 +14,7 @@ from ..build import STAGES
 from ..presets import PRESETS
 from .options import (
     FINITE,
+    FiniteFloat,
     backbone_option,
     catalog_option,
     logger,
@@ -37,11 +38,16 @@ def catalog_group() -> None:
               help="cairo7 (the paper's districts) or synthetic7 (the built-in city) [default: an empty catalog].")
 @full_option
 @district_size_option
-def catalog_init(root, preset, full, size_px):
+@click.option("--window-m", "windows_m", type=FiniteFloat(20, 5000), multiple=True,
+              help="A feature store window's ground size for every preset district, m (repeatable, one store "
+              "each; see dus catalog add --window-m) [default: the index stage's 500 px at zoom 17].")
+def catalog_init(root, preset, full, size_px, windows_m):
     """Create a catalog folder, empty or from a preset."""
     from ..store import DistrictCatalog
 
-    cat = DistrictCatalog.init(root, preset, full=full, size_px=size_px)
+    if windows_m and not preset:
+        raise click.UsageError("--window-m sizes a preset's districts: give --preset, or give it to dus catalog add")
+    cat = DistrictCatalog.init(root, preset, full=full, size_px=size_px, windows_m=list(windows_m))
     click.echo(f"{root}: {len(cat.slugs())} districts")
 
 
@@ -77,9 +83,16 @@ def catalog_show(slug, root):
 @click.option("--query", "query", required=True,
               help="Provider standing in for drone footage, or a local GeoTIFF.")
 @click.option("--zoom", type=int, default=17, show_default=True, help="Zoom of the tiles (providers only).")
-def catalog_add(slug, root, name, bbox, geojson, reference, query, zoom):
+@click.option("--common", is_flag=True, help="Local maps: the district's polygon is where both maps have valid "
+              "pixels [default: the reference map's extent].")
+@click.option("--window-m", "windows_m", type=FiniteFloat(20, 5000), multiple=True,
+              help="Local maps: a feature store window's ground size, m (repeatable, one store each; about the "
+              "frames' footprint / 1.41 for a window inside them at any heading, e.g. 145 for 120 m and 84 "
+              "degrees) [default: the index stage's 500 px at zoom 17].")
+def catalog_add(slug, root, name, bbox, geojson, reference, query, zoom, common, windows_m):
     """Add a district SLUG: from providers over a bbox or a GeoJSON polygon, or from local GeoTIFFs
-    (its polygon then defaults to the reference map's extent)."""
+    (its polygon then defaults to the reference map's extent). Where every map has valid pixels
+    is recorded as the district's flight area (dus fly keeps to it)."""
     from shapely.geometry import box, mapping
 
     from geotiles.areas import read_geojson_area
@@ -99,10 +112,12 @@ def catalog_add(slug, root, name, bbox, geojson, reference, query, zoom):
     cat = DistrictCatalog.open(root)
     if all(local):
         maps = {"reference": Path(reference), "query": Path(query)}
-        d = cat.add_maps(slug, name or slug, maps, geom)
+        d = cat.add_maps(slug, name or slug, maps, geom, common=common, windows_m=list(windows_m))
         shares = local_maps_overlap(maps, geom)
         click.echo("the reference map covers " + ", ".join(f"{v:.0%} of the {k}" for k, v in shares.items()))
     else:
+        if common or windows_m:
+            raise click.UsageError("--common and --window-m are for districts from local GeoTIFFs")
         for p in (reference, query):
             resolve_provider(p)
         d = cat.add_district(slug, name or slug, geom, {"reference": reference, "query": query}, zoom)

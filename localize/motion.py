@@ -1,0 +1,125 @@
+"""Frame-to-frame motion: how far the drone moved between two frames, in ground metres.
+
+Consecutive frames at 1 Hz overlap by most of their area. Each frame is turned north-up by
+its heading (the compass less its estimated bias), resampled to one ground sampling distance
+and correlated with the previous one by phase correlation (:func:`cv2.phaseCorrelate`); the
+shift of the ground between them, in metres east and north, is the drone's motion. Errors
+in the heading turn the motion and errors in the altitude scale it: :class:`Motion` carries
+both as its covariance. Featureless ground, a frame that shares too little with the previous
+one, or a correlation peak that is no peak gives no motion (the filter then coasts on its
+velocity).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+#: Edge of the correlated views (px) and the share of the frame they span (the largest
+#: centred square inside the frame at any heading).
+VIEW_PX = 256
+VIEW_SHARE = 1 / math.sqrt(2)
+#: The phase correlation's peak response below which there is no motion (featureless ground
+#: or nothing in common gives about 0.05; 0.3 leaves a margin).
+MIN_RESPONSE = 0.3
+#: Grey levels (standard deviation) under which a view is featureless.
+MIN_CONTRAST = 2.0
+#: The largest shift measured, as a share of the view (farther, the views share too little).
+MAX_SHIFT = 0.35
+
+
+@dataclass(frozen=True)
+class Motion:
+    """The drone's motion between two frames: metres east and north (the ground's shift), its
+    2x2 covariance (m^2) and the correlation's peak response (0-1)."""
+
+    east_m: float
+    north_m: float
+    cov_m2: np.ndarray
+    response: float
+
+    @property
+    def vector(self) -> np.ndarray:
+        return np.array([self.east_m, self.north_m], np.float64)
+
+
+@dataclass(frozen=True)
+class _View:
+    grey: np.ndarray  # (VIEW_PX, VIEW_PX) float32, north-up
+    gsd_m: float  # ground metres per view pixel
+    frame_gsd_m: float  # ground metres per frame pixel
+
+
+class MotionEstimator:
+    """Measures the motion between each frame and the one before it (:meth:`step`).
+
+    Parameters
+    ----------
+    shift_sigma_px:
+        Standard error of the measured shift in frame pixels (a gimbal's jitter and the
+        correlation's own error).
+    """
+
+    def __init__(self, shift_sigma_px: float = 1.5) -> None:
+        self.shift_sigma_px = shift_sigma_px
+        self._window = cv2.createHanningWindow((VIEW_PX, VIEW_PX), cv2.CV_32F)
+        self._last: _View | None = None
+
+    def reset(self) -> None:
+        self._last = None
+
+    def step(self, image: np.ndarray, heading_deg: float | None, gsd_m: float, heading_sigma_deg: float,
+             scale_sigma: float) -> Motion | None:
+        """The motion from the previous frame to ``image`` (RGB uint8), whose top points to
+        ``heading_deg`` (None: unknown, no motion) and whose pixels are ``gsd_m`` ground metres;
+        the heading is known to ``heading_sigma_deg`` and the scale to the fraction
+        ``scale_sigma``. None for the first frame and wherever no motion is measured."""
+        view = None if heading_deg is None else _north_up(image, heading_deg, gsd_m)
+        last, self._last = self._last, view
+        if view is None or last is None or min(float(view.grey.std()), float(last.grey.std())) < MIN_CONTRAST:
+            return None
+        grey = last.grey
+        if abs(last.gsd_m / view.gsd_m - 1) > 0.02:  # the altitude changed: bring the last view to this scale
+            k = last.gsd_m / view.gsd_m
+            m = cv2.getRotationMatrix2D(((VIEW_PX - 1) / 2, (VIEW_PX - 1) / 2), 0.0, k)
+            grey = cv2.warpAffine(grey, m, (VIEW_PX, VIEW_PX), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        (dx, dy), response = cv2.phaseCorrelate(grey, view.grey, self._window)
+        if not (math.isfinite(dx) and math.isfinite(dy)) or response < MIN_RESPONSE:
+            return None
+        if math.hypot(dx, dy) > MAX_SHIFT * VIEW_PX:
+            return None
+        # the ground moved by (dx, dy) view px (x east, y south): the drone moved the other way
+        d = np.array([-dx, dy], np.float64) * view.gsd_m
+        length = float(np.hypot(*d))
+        sigma_shift = self.shift_sigma_px * view.frame_gsd_m
+        along = math.hypot(sigma_shift, length * scale_sigma)
+        across = math.hypot(sigma_shift, length * math.radians(heading_sigma_deg))
+        if length > 0:
+            u = d / length
+            rot = np.array([[u[0], -u[1]], [u[1], u[0]]])
+            cov = rot @ np.diag([along ** 2, across ** 2]) @ rot.T
+        else:
+            cov = np.eye(2) * sigma_shift ** 2
+        return Motion(float(d[0]), float(d[1]), cov, float(response))
+
+
+def _north_up(image: np.ndarray, heading_deg: float, gsd_m: float) -> _View:
+    """The centred square of ``image`` that stays inside it at any heading, turned north-up, grey,
+    :data:`VIEW_PX` across."""
+    grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+    h, w = grey.shape
+    side = min(h, w)
+    # resample first (area-averaged), then turn: VIEW_PX is VIEW_SHARE of the resampled frame
+    full = max(VIEW_PX, round(VIEW_PX / VIEW_SHARE))
+    small = cv2.resize(grey[(h - side) // 2:(h - side) // 2 + side, (w - side) // 2:(w - side) // 2 + side],
+                       (full, full), interpolation=cv2.INTER_AREA).astype(np.float32)
+    # the frame's top points to the heading: turning it by -heading (counter-clockwise in
+    # OpenCV's positive sense is +angle) brings north to the top
+    c = (full - 1) / 2
+    m = cv2.getRotationMatrix2D((c, c), -heading_deg, 1.0)
+    m[:, 2] += (VIEW_PX - full) / 2
+    turned = cv2.warpAffine(small, m, (VIEW_PX, VIEW_PX), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    return _View(turned, gsd_m * side / full, gsd_m)

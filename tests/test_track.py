@@ -1,0 +1,168 @@
+"""The track: frame-to-frame motion, positions only where the track vouches for them, its
+errors checked independently, the stores a flight's frames fit, and a real flight that never
+reports a wrong fix."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+from pyproj import Geod
+
+from localize.motion import MotionEstimator
+
+
+def _texture(seed: int, size: int = 900) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    low = cv2.resize(rng.uniform(0, 255, (60, 60)).astype(np.float32), (size, size), interpolation=cv2.INTER_CUBIC)
+    return np.repeat(np.clip(low, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+
+
+def _frame(ground: np.ndarray, east_px: float, north_px: float, heading_deg: float, size: int = 320) -> np.ndarray:
+    """A frame of ``ground`` (north-up, 1 m a pixel) centred ``east_px``/``north_px`` from its
+    middle, its top pointing to ``heading_deg``."""
+    c = (ground.shape[1] - 1) / 2
+    m = cv2.getRotationMatrix2D((c + east_px, c - north_px), heading_deg, 1.0)
+    m[:, 2] += (size - 1) / 2 - np.array([c + east_px, c - north_px])
+    return cv2.warpAffine(ground, m, (size, size), flags=cv2.INTER_LINEAR)
+
+
+@pytest.mark.parametrize("heading_deg", [0.0, 37.0, 200.0])
+def test_motion_measures_the_ground_shift_in_metres(heading_deg):
+    """Two frames 12 m east and 7 m north apart, at a heading: the motion says so within 0.5 m,
+    whatever the heading; featureless ground gives none."""
+    ground = _texture(0)
+    est = MotionEstimator()
+    assert est.step(_frame(ground, 0, 0, heading_deg), heading_deg, 1.0, 2.0, 0.02) is None  # first frame
+    m = est.step(_frame(ground, 12, 7, heading_deg), heading_deg, 1.0, 2.0, 0.02)
+    assert m is not None and abs(m.east_m - 12) < 0.5 and abs(m.north_m - 7) < 0.5, m
+    assert m.cov_m2.shape == (2, 2) and np.all(np.linalg.eigvalsh(m.cov_m2) > 0)
+    flat = np.full((320, 320, 3), 128, np.uint8)
+    est.reset()
+    est.step(flat, heading_deg, 1.0, 2.0, 0.02)
+    assert est.step(flat, heading_deg, 1.0, 2.0, 0.02) is None
+
+
+def test_lost_frames_have_no_position_and_errors_are_geodesic(demo_flight):
+    """Only a tracking frame has a Point; every other frame's feature has no geometry, its answer
+    in the properties. Each error_m is the geodesic distance, computed here with pyproj from
+    poses.geojson, between the truth and the track's position."""
+    out, _ = demo_flight
+    doc = json.loads((out / "track.geojson").read_text())
+    frames = [f for f in doc["features"] if f["properties"].get("role") != "track"]
+    assert frames and any(f["properties"]["state"] != "tracking" for f in frames)
+    for f in frames:
+        p = f["properties"]
+        if p["state"] == "tracking":
+            assert f["geometry"]["type"] == "Point" and f["geometry"]["coordinates"] == [p["lon"], p["lat"]]
+        else:
+            assert f["geometry"] is None and p["lon"] is None and not p["fix"], p
+    truth = {f["properties"]["frame"]: f["geometry"]["coordinates"]
+             for f in json.loads((out / "flight" / "poses.geojson").read_text())["features"]
+             if f["geometry"]["type"] == "Point"}
+    geod = Geod(ellps="WGS84")
+    checked = 0
+    for f in frames:
+        p = f["properties"]
+        if p["lon"] is not None:
+            lon, lat = truth[p["frame"]]
+            assert p["error_m"] == pytest.approx(geod.inv(lon, lat, p["lon"], p["lat"])[2], abs=1e-6)
+            checked += 1
+    assert checked >= 10
+
+
+def test_each_frame_picks_the_store_it_fits(demo_flight, tmp_path, run_dus):
+    """A frame's footprint picks each district's store; frames too small for any window are
+    refused, up front on the CLI (one line, exit 2, the --window-m to add)."""
+    from catalog.flights import FlightLocators, FootprintTooSmall, flight_stores
+    from catalog.store import DistrictCatalog
+    from localize.errors import QueryError
+
+    out, _ = demo_flight
+    cat = DistrictCatalog.open(out / "flight-catalog")
+    stores = flight_stores(cat, 714.0)
+    assert len(stores) == 2
+    for s in stores:
+        s.close()
+    with pytest.raises(FootprintTooSmall, match="--window-m 67"):
+        flight_stores(cat, 100.0)
+    locators = FlightLocators(cat, None)
+    with pytest.raises(QueryError, match="cover 100 m across"):
+        locators(100.0)
+    low = tmp_path / "low"
+    code, _, err = run_dus(["fly", "-c", out / "flight-catalog", "--random", "--frames", "3", "--altitude", "50",
+                            "--out-dir", low, "-q"])
+    assert code == 0, err
+    code, _, err = run_dus(["track", low, "-c", out / "flight-catalog", "-o", tmp_path / "t.geojson", "-q"])
+    assert code == 2 and "--window-m" in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "t.geojson").exists()
+
+
+def test_a_random_flight_keeps_to_where_both_maps_are(shared_data, tmp_path):
+    """Joplin's two maps half overlap: a district of their common part records it, and a random
+    path's points lie in it."""
+    from shapely.geometry import Point, shape
+
+    from catalog.flights import query_maps
+    from catalog.store import DistrictCatalog
+    from localize.flight import random_path
+
+    d = shared_data / "joplin"
+    cat = DistrictCatalog.init(tmp_path / "cat")
+    dist = cat.add_maps("joplin", "Joplin", {"reference": d / "joplin_pre_tile_337-9136.tif",
+                                              "query": d / "joplin_post_tile_31500-5137.tif"},
+                        common=True, windows_m=[145])
+    area = cat.flight_area()
+    assert dist.windows_m == (145.0,) and shape(dist.geometry).equals_exact(area, 1e-9)
+    maps = query_maps(cat)
+    try:
+        for seed in range(5):
+            pts = random_path(maps, np.random.default_rng([seed, 0]), area=area)
+            assert all(area.contains(Point(p)) for p in pts)
+    finally:
+        for m in maps.values():
+            m.close()
+
+
+def test_a_real_flight_reports_no_wrong_fix(shared_data, tmp_path, run_dus):
+    """A short random flight over the NAIP pair (2010 map, 2020 frames), tracked with the CLI:
+    it converges, and no frame reports a position or takes a fix more than 50 m off."""
+    d = shared_data / "naip"
+    cat, fl, tr = tmp_path / "cat", tmp_path / "fl", tmp_path / "tr.geojson"
+    steps = [["catalog", "init", "-c", cat],
+             ["catalog", "add", "naip", "-c", cat, "--reference", d / "m_4709963_se_14_1_20100629.tif",
+              "--query", d / "m_4709963_se_14_1_20200831.tif"],
+             ["build", "-c", cat, "--stage", "index", "-q"],
+             ["fly", "-c", cat, "--random", "--frames", "20", "--speed", "20", "--seed", "1", "--out-dir", fl, "-q"],
+             ["track", fl, "-c", cat, "--refine", "-o", tr, "-q"]]
+    for args in steps:
+        code, res, err = run_dus(args)
+        assert code == 0, (args, err)
+    summary = json.loads(res)
+    assert summary["converged_at"] is not None and summary["wrong"] == 0, summary
+    frames = [f["properties"] for f in json.loads(tr.read_text())["features"] if "frame" in f["properties"]]
+    for p in frames:
+        assert p["error_m"] is None or p["error_m"] <= 50, p
+        assert not p["fix"] or p["answer_error_m"] <= 50, p
+    assert sum(p["error_m"] is not None for p in frames) >= 8
+    assert math.isfinite(summary["error_m"]["median"])
+
+
+def test_store_windows_are_recorded_and_checked(tmp_path, run_dus):
+    """`dus catalog init --window-m` sizes a preset's stores; bad sizes, or sizes with no preset,
+    are one line and exit 2."""
+    from catalog.build import store_keys
+    from catalog.store import DistrictCatalog
+
+    code, _, err = run_dus(["catalog", "init", "-c", tmp_path / "a", "--preset", "synthetic7", "--window-m", "480",
+                            "--window-m", "200"])
+    assert code == 0, err
+    d = DistrictCatalog.open(tmp_path / "a").districts()[0]
+    assert d.windows_m == (480.0, 200.0) and store_keys(d) == ["store-block4_pool-480m", "store-block4_pool-200m"]
+    for args, needle in ((["--window-m", "480"], "preset"), (["--preset", "synthetic7", "--window-m", "5"], "5")):
+        code, _, err = run_dus(["catalog", "init", "-c", tmp_path / "b", *args])
+        assert code == 2 and needle in err and len(err.splitlines()) == 1, err
+        assert not (tmp_path / "b").exists()
