@@ -175,6 +175,7 @@ def main() -> None:
         classifier_path,
         query_maps,
         reference_maps,
+        store_windows,
     )
     from catalog.store import DistrictCatalog
     from localize.backbones import load_backbone
@@ -210,20 +211,20 @@ def main() -> None:
     clf = DistrictClassifier.load(model) if model else None
     options = TrackOptions() if args.min_confidence is None else TrackOptions(min_confidence=args.min_confidence)
     rows, all_frames, names = [], [], []
+    area, windows = cat.flight_area(), store_windows(cat)
     seeds = args.seeds if args.path == "random" else [None]
     for seed in seeds:
         flight_dir = work / f"flight-{args.data}-{args.path}-{seed}-{args.frames}-{altitude:.0f}"
         maps = query_maps(cat)
         try:
-            path = random_path(maps, np.random.default_rng([seed, 0]), area=cat.flight_area()) \
-                if seed is not None else line
+            path = random_path(maps, np.random.default_rng([seed, 0]), area=area) if seed is not None else line
             plan = FlightPlan(path=tuple(map(tuple, path)), frames=args.frames, camera=camera, seed=seed or 0)
-            fs = fly(plan, maps, flight_dir, overwrite=True, area=cat.flight_area())
+            fs = fly(plan, maps, flight_dir, overwrite=True, area=area)
         finally:
             for m in maps.values():
                 m.close()
         flight = read_flight(flight_dir)
-        with FlightLocators(cat, backbone, clf, refine=True, fine=True) as locators:  # as dus track --refine
+        with FlightLocators(windows, backbone, clf, refine=True, fine=True) as locators:  # as dus track --refine
             t0 = time.perf_counter()
             frames = track_flight(flight, locators, options)
             track_s = time.perf_counter() - t0

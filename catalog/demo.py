@@ -201,12 +201,11 @@ def flight_stage(out: Path, *, single_every: int = SINGLE_EVERY, log: Callable[[
 
     from localize.backbones import load_backbone
     from localize.flight import FlightPlan, fly, read_flight
-    from localize.locate import Locator
     from localize.track import TrackOptions, summarize, track_flight
     from localize.trackreport import write_track
 
     from .build import INDEX_PARAMS
-    from .flights import flight_stores, query_maps, reference_maps
+    from .flights import FlightLocators, query_maps, reference_maps, store_windows
 
     t = time.perf_counter()
     root = out / "flight-catalog"
@@ -224,10 +223,10 @@ def flight_stage(out: Path, *, single_every: int = SINGLE_EVERY, log: Callable[[
     finally:
         for m in maps.values():
             m.close()
-    stores = flight_stores(cat, plan.camera.gsd_m() * plan.camera.size_px)
-    with Locator(stores, load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"]), refine=True) as loc:
+    backbone = load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"])
+    with FlightLocators(store_windows(cat), backbone, refine=True) as locators:  # as dus track does
         opts = TrackOptions(single_frame=single_every > 0, single_every=max(1, single_every))
-        frames = track_flight(read_flight(out / "flight"), loc, opts)
+        frames = track_flight(read_flight(out / "flight"), locators, opts)
     s = summarize(frames)
     write_track(frames, s, out / "track.geojson", reference_maps(cat))
     e, one = s.error_m, s.single_error_m

@@ -78,22 +78,15 @@ def choose_stores(windows: dict[str, list[tuple[float, Path]]], footprint_m: flo
     return chosen
 
 
-def flight_stores(cat: DistrictCatalog, footprint_m: float) -> list:
-    """The stores (opened :class:`~localize.featurestore.FeatureStore`) that
-    :func:`choose_stores` picks for frames covering ``footprint_m`` metres."""
-    from localize.featurestore import FeatureStore
-
-    return [FeatureStore(p) for p in choose_stores(store_windows(cat), footprint_m)]
-
-
 class FlightLocators:
     """A :class:`~localize.locate.Locator` for each frame's footprint (``locators(footprint_m)``):
-    each district's store as :func:`choose_stores` picks it, one locator per distinct choice,
-    all with ``backbone``, ``classifier`` and the locator ``options``. A footprint no store fits
-    is a :class:`~localize.errors.QueryError` saying why (the tracker skips that frame's search)."""
+    each district's store as :func:`choose_stores` picks it from ``windows``
+    (:func:`store_windows`), one locator per distinct choice, all with ``backbone``,
+    ``classifier`` and the locator ``options``. A footprint no store fits is a
+    :class:`~localize.errors.QueryError` saying why (the tracker skips that frame's search)."""
 
-    def __init__(self, cat: DistrictCatalog, backbone, classifier=None, **options) -> None:
-        self.windows = store_windows(cat)
+    def __init__(self, windows: dict[str, list[tuple[float, Path]]], backbone, classifier=None, **options) -> None:
+        self.windows = windows
         self.backbone, self.classifier, self.options = backbone, classifier, options
         self._locators: dict[tuple[Path, ...], object] = {}
 

@@ -77,19 +77,21 @@ def test_lost_frames_have_no_position_and_errors_are_geodesic(demo_flight):
 def test_each_frame_picks_the_store_it_fits(demo_flight, tmp_path, run_dus):
     """A frame's footprint picks each district's store; frames too small for any window are
     refused, up front on the CLI (one line, exit 2, the --window-m to add)."""
-    from catalog.flights import FlightLocators, FootprintTooSmall, flight_stores
+    from catalog.flights import (
+        FlightLocators,
+        FootprintTooSmall,
+        choose_stores,
+        store_windows,
+    )
     from catalog.store import DistrictCatalog
     from localize.errors import QueryError
 
     out, _ = demo_flight
-    cat = DistrictCatalog.open(out / "flight-catalog")
-    stores = flight_stores(cat, 714.0)
-    assert len(stores) == 2
-    for s in stores:
-        s.close()
+    windows = store_windows(DistrictCatalog.open(out / "flight-catalog"))
+    assert len(choose_stores(windows, 714.0)) == 2
     with pytest.raises(FootprintTooSmall, match="--window-m 67"):
-        flight_stores(cat, 100.0)
-    locators = FlightLocators(cat, None)
+        choose_stores(windows, 100.0)
+    locators = FlightLocators(windows, None)
     with pytest.raises(QueryError, match="cover 100 m across"):
         locators(100.0)
     low = tmp_path / "low"

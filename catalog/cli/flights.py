@@ -131,7 +131,7 @@ def track_cmd(flight_dir, root, refine, heading_tolerance_deg, min_confidence, s
     opts = TrackOptions(heading_tolerance_deg=heading_tolerance_deg, min_confidence=min_confidence,
                         single_frame=single_frame)
     backbone = load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"])
-    with FlightLocators(cat, backbone, clf, refine=True, fine=refine) as locators:
+    with FlightLocators(windows, backbone, clf, refine=True, fine=refine) as locators:
         tracker = Tracker(locators, opts)
         frames = track_flight(flight, locators, opts, progress=progress_printer(quiet), tracker=tracker)
     if tracker.refusals and all(f.confidence is None for f in frames):
