@@ -105,7 +105,7 @@ def _r(v, nd: int = 1):
 
 
 def pooled(frames_by_flight: list[list]) -> dict:
-    from localize.track import WRONG_M
+    from localize.track import is_wrong
 
     err, held, secs = [], [], {}
     for frames in frames_by_flight:
@@ -116,9 +116,7 @@ def pooled(frames_by_flight: list[list]) -> dict:
                 held.append(f.error_m <= f.radius95_m)
             secs.setdefault(f.mode, []).append(f.seconds)
     e = np.array(err)
-    wrong = sum(sum((f.error_m is not None and f.error_m > WRONG_M)
-                    or (f.fix and f.answer_error_m is not None and f.answer_error_m > WRONG_M) for f in fr)
-                for fr in frames_by_flight)
+    wrong = sum(is_wrong(f) for fr in frames_by_flight for f in fr)
     return {"flights": len(frames_by_flight), "positions": len(e),
             "median_m": _r(np.median(e)) if len(e) else None, "p95_m": _r(np.percentile(e, 95)) if len(e) else None,
             "max_m": _r(e.max()) if len(e) else None, "wrong_over_50m": wrong,

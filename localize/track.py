@@ -64,7 +64,7 @@ class TrackOptions:
     ----------
     heading_tolerance_deg:
         The compass error searched when lost (degrees either side of the reading); also the
-        heading's standard error in the motion before the compass bias is learned.
+        heading's standard error in the motion before the motion is calibrated from fixes.
     min_confidence:
         A lost frame's answer counts for a hypothesis at or above this confidence.
     fix_confidence:
@@ -272,7 +272,6 @@ class Tracker:
         self.hypotheses: list[_Hypothesis] = []
         self.compass_bias = 0.0  # degrees: compass reading minus the estimated heading
         self.altitude_scale = 1.0  # the true GSD over the altimeter's
-        self.learned = 0  # fixes the biases were learned from
         self.last_time: float | None = None
         self.misses = self.contradictions = 0
         self.probation = 0  # fixes a new track still needs before it reports positions
@@ -567,7 +566,6 @@ class Tracker:
     def _learn(self, answer: Candidate, heading_deg: float | None) -> None:
         """The compass bias and the altimeter's scale, from a fix's estimated heading and scale
         (a running mean, so one poor estimate moves them little)."""
-        self.learned += 1
         if heading_deg is not None and answer.heading_deg is not None:
             bias = (heading_deg - answer.heading_deg + 180) % 360 - 180
             self.compass_bias += 0.3 * ((bias - self.compass_bias + 180) % 360 - 180)
@@ -623,6 +621,13 @@ def add_truth(ft: FrameTrack, pose) -> None:
 WRONG_M = 50.0
 
 
+def is_wrong(f: FrameTrack) -> bool:
+    """Whether a frame reports a position, or takes a fix whose answer lies, more than
+    :data:`WRONG_M` from the truth."""
+    return ((f.error_m is not None and f.error_m > WRONG_M)
+            or (f.fix and f.answer_error_m is not None and f.answer_error_m > WRONG_M))
+
+
 @dataclass
 class TrackSummary:
     """Figures of a tracked flight (errors in geodesic metres, when the truth is known)."""
@@ -669,8 +674,7 @@ def summarize(frames: list[FrameTrack]) -> TrackSummary:
         errors = _figures([f.error_m for f in after])
         if after:
             errors["tracked_share"] = float(np.mean([f.lon is not None for f in after]))
-        wrong = sum((f.error_m is not None and f.error_m > WRONG_M)
-                    or (f.fix and f.answer_error_m is not None and f.answer_error_m > WRONG_M) for f in known)
+        wrong = sum(is_wrong(f) for f in known)
         held = [f for f in known if f.error_m is not None and f.radius95_m is not None]
         coverage = float(np.mean([f.error_m <= f.radius95_m for f in held])) if held else None
     tried = [f for f in known if f.single]
