@@ -129,14 +129,11 @@ def common_area(maps: dict[str, str | Path], geometry: dict | None = None):
 
 
 def check_windows_m(windows_m: list[float]) -> tuple[float, ...]:
-    """Store window sizes on the ground (m), each finite and in [20, 5000], distinct, largest first."""
-    import math
+    """Store window sizes on the ground (m), each in the ``window_m`` range of
+    :data:`geotiles.quantities.RANGES`, distinct, largest first."""
+    from geotiles.quantities import check_quantity
 
-    out = []
-    for w in windows_m:
-        if not (isinstance(w, (int, float)) and math.isfinite(w) and 20 <= w <= 5000):
-            raise CatalogError(f"a store window must lie in [20, 5000] m on the ground, got {w}")
-        out.append(float(w))
+    out = [check_quantity("window_m", w, error=CatalogError) for w in windows_m]
     if len(set(out)) != len(out):
         raise CatalogError(f"store windows given twice: {sorted(out)}")
     return tuple(sorted(out, reverse=True))

@@ -34,7 +34,8 @@ class Range:
 
 
 #: The table: a drone's height above the ground, its ground speed, the camera's frame rate, field
-#: of view and tilt off nadir, and the ground sampling distance of any image or map.
+#: of view and tilt off nadir, the ground sampling distance of any image or map, and the ground
+#: size of a feature store's windows.
 RANGES = {
     "altitude_m": Range("altitude", 1.0, 20_000.0, "m"),
     "speed_mps": Range("speed", 0.0, 300.0, "m/s", low_open=True),
@@ -42,6 +43,7 @@ RANGES = {
     "fov_deg": Range("field of view", 1.0, 170.0, "degrees"),
     "tilt_deg": Range("tilt", 0.0, 45.0, "degrees"),
     "gsd_m": Range("ground sampling distance", 0.001, 1000.0, "m per pixel"),
+    "window_m": Range("store window", 20.0, 5000.0, "m on the ground"),
 }
 
 

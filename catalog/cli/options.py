@@ -111,6 +111,16 @@ output_option = click.option("-o", "--output", required=True, type=click.Path(di
                              help="Output file.")
 catalog_option = click.option("-c", "--catalog", "root", type=click.Path(file_okay=False, path_type=Path),
                               default=Path("."), show_default=True, help="Catalog folder.")
+def window_m_option(help_text: str):
+    """``--window-m`` (repeatable): store window ground sizes in metres, in the ``window_m`` range of
+    :data:`geotiles.quantities.RANGES`; ``help_text`` says whose."""
+    from geotiles.quantities import RANGES
+
+    r = RANGES["window_m"]
+    return click.option("--window-m", "windows_m", type=FiniteFloat(r.low, r.high), multiple=True,
+                        help=help_text + " [default: the index stage's 500 px at zoom 17].")
+
+
 seed_option = click.option("--seed", type=click.IntRange(0, 2 ** 63 - 1), default=0, show_default=True,
                            help="Seed of every random draw.")
 

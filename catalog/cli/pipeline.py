@@ -14,12 +14,12 @@ from ..build import STAGES
 from ..presets import PRESETS
 from .options import (
     FINITE,
-    FiniteFloat,
     backbone_option,
     catalog_option,
     logger,
     out_dir_option,
     quiet_option,
+    window_m_option,
 )
 from .tiles import district_size_option, full_option
 
@@ -38,9 +38,8 @@ def catalog_group() -> None:
               help="cairo7 (the paper's districts) or synthetic7 (the built-in city) [default: an empty catalog].")
 @full_option
 @district_size_option
-@click.option("--window-m", "windows_m", type=FiniteFloat(20, 5000), multiple=True,
-              help="A feature store window's ground size for every preset district, m (repeatable, one store "
-              "each; see dus catalog add --window-m) [default: the index stage's 500 px at zoom 17].")
+@window_m_option("A feature store window's ground size for every preset district, m (repeatable, one store "
+                 "each; see dus catalog add --window-m)")
 def catalog_init(root, preset, full, size_px, windows_m):
     """Create a catalog folder, empty or from a preset."""
     from ..store import DistrictCatalog
@@ -85,10 +84,9 @@ def catalog_show(slug, root):
 @click.option("--zoom", type=int, default=17, show_default=True, help="Zoom of the tiles (providers only).")
 @click.option("--common", is_flag=True, help="Local maps: the district's polygon is where both maps have valid "
               "pixels [default: the reference map's extent].")
-@click.option("--window-m", "windows_m", type=FiniteFloat(20, 5000), multiple=True,
-              help="Local maps: a feature store window's ground size, m (repeatable, one store each; about the "
-              "frames' footprint / 1.41 for a window inside them at any heading, e.g. 145 for 120 m and 84 "
-              "degrees) [default: the index stage's 500 px at zoom 17].")
+@window_m_option("Local maps: a feature store window's ground size, m (repeatable, one store each; about the "
+                 "frames' footprint / 1.41 for a window inside them at any heading, e.g. 145 for 120 m and 84 "
+                 "degrees)")
 def catalog_add(slug, root, name, bbox, geojson, reference, query, zoom, common, windows_m):
     """Add a district SLUG: from providers over a bbox or a GeoJSON polygon, or from local GeoTIFFs
     (its polygon then defaults to the reference map's extent). Where every map has valid pixels
