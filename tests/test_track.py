@@ -154,8 +154,8 @@ def test_a_real_flight_reports_no_wrong_fix(shared_data, tmp_path, run_dus):
 
 
 def test_store_windows_are_recorded_and_checked(tmp_path, run_dus):
-    """`dus catalog init --window-m` sizes a preset's stores; bad sizes, or sizes with no preset,
-    are one line and exit 2."""
+    """`dus catalog init --window-m` sizes a preset's stores; bad sizes, sizes with no preset, and
+    --common or --window-m for a district from providers are one line and exit 2."""
     from catalog.build import store_keys
     from catalog.store import DistrictCatalog
 
@@ -168,3 +168,8 @@ def test_store_windows_are_recorded_and_checked(tmp_path, run_dus):
         code, _, err = run_dus(["catalog", "init", "-c", tmp_path / "b", *args])
         assert code == 2 and needle in err and len(err.splitlines()) == 1, err
         assert not (tmp_path / "b").exists()
+    for flag in (["--common"], ["--window-m", "145"]):  # both are for local maps only
+        code, _, err = run_dus(["catalog", "add", "giza", "-c", tmp_path / "a", "--bbox", "31.10", "29.97", "31.14",
+                                "30.00", "--reference", "esri", "--query", "bing", *flag])
+        assert code == 2 and "local GeoTIFFs" in err and len(err.splitlines()) == 1, err
+    assert "giza" not in DistrictCatalog.open(tmp_path / "a").slugs()
