@@ -13,6 +13,7 @@ import copy
 import dataclasses
 import hashlib
 import json
+import math
 import zipfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -27,6 +28,8 @@ from geotiles.files import atomic_output, atomic_write_text, dumps_json
 
 from .backbones import Backbone, check_compatible, load_backbone, tensor_digest
 from .errors import ModelError, QueryError
+from .features import Grid
+from .views import to_network
 
 
 def check_districts(names: Iterable[str], classes: Sequence[str]) -> None:
@@ -192,6 +195,30 @@ class DistrictClassifier:
             raise QueryError(f"{name} covers {side_m:.0f} m, too small to classify: the model saw {window_m:.0f} m "
                              "windows (give an image at least half that wide)")
 
+    def view(self, image: np.ndarray, gsd_m: float, heading_deg: float | None = None) -> np.ndarray:
+        """What the model is shown of a camera frame (H, W, 3) uint8 of ``gsd_m`` ground metres per
+        pixel whose top points to ``heading_deg`` (clockwise from north): its north-up window about
+        the centre, as large as the model's (``window_m``) or the largest the frame holds, at the
+        model's ground scale, as the model saw its windows (a whole frame resized would show it
+        the ground smaller, and turned): (S, S, 3) uint8, S the model's input or less."""
+        window_m, window_px = self.meta["window_m"], self.meta["window_px"]
+        a = math.radians(heading_deg or 0.0)
+        side_m = min(window_m, 0.97 * min(image.shape[:2]) * gsd_m / (abs(math.cos(a)) + abs(math.sin(a))))
+        self.check_ground_size(side_m, "the frame's north-up view")
+        input_px = int(self.meta.get("input_px", 224))
+        px_m = window_m / window_px  # ground metres per pixel of the model's windows
+        grid = Grid(max(1, int(side_m / px_m)), max(32, int(round(input_px * side_m / window_m))), 32)
+        return to_network(image, gsd_m, _ModelWindow(grid, px_m), heading_deg)
+
+    def predict_view(self, image: np.ndarray, gsd_m: float, heading_deg: float | None = None,
+                     backbone: Backbone | None = None) -> np.ndarray:
+        """Class probabilities (K,) of a camera frame's :meth:`view`; a model that does not know
+        its window's ground size classifies the whole image (:meth:`predict_image`)."""
+        if not self.meta.get("window_m") or not self.meta.get("window_px"):
+            return self.predict_image(image, backbone)
+        x = self.view(image, gsd_m, heading_deg)
+        return self.predict_images(torch.from_numpy(x.transpose(2, 0, 1).copy())[None], backbone)[0]
+
     def predict_image(self, image: np.ndarray, backbone: Backbone | None = None) -> np.ndarray:
         """Class probabilities (K,) of one RGB image (H, W, 3) uint8, resized to the model's input."""
         import cv2
@@ -211,6 +238,14 @@ class DistrictClassifier:
         b = backbone or self.backbone()
         f = b.features(images, self.meta["tap"]).mean(dim=(2, 3)).numpy()
         return self.predict_features(f)
+
+
+@dataclass(frozen=True)
+class _ModelWindow:
+    """A classifier's window as :func:`localize.views.to_network` cuts it."""
+
+    grid: Grid
+    gsd_m: float
 
 
 def with_tuned(backbone: Backbone, tuned: dict[str, torch.Tensor]) -> Backbone:

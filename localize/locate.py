@@ -100,11 +100,14 @@ class Locator:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def districts_for(self, image: np.ndarray) -> list[tuple[str, float | None]]:
-        """The districts to search: the classifier's best (two when its best is under ``unsure``)."""
+    def districts_for(self, image: np.ndarray, gsd_m: float,
+                      heading_deg: float | None = None) -> list[tuple[str, float | None]]:
+        """The districts to search: the classifier's best for the image's north-up view
+        (:meth:`~localize.classifier.DistrictClassifier.predict_view`; two when its best is under
+        ``unsure``)."""
         if self.classifier is None:
             return [(d, None) for d in self.stores]
-        p = self.classifier.predict_image(image, self.classifier_backbone)
+        p = self.classifier.predict_view(image, gsd_m, heading_deg, self.classifier_backbone)
         order = [int(k) for k in np.argsort(-p) if self.classifier.classes[int(k)] in self.stores]
         if not order:
             raise StoreError(f"no store for any district the model knows ({self.classifier.classes})")
@@ -123,7 +126,8 @@ class Locator:
         """
         poses = search_poses(heading_deg, heading_tolerance_deg, scale_tolerance)
         found: list[Candidate] = []
-        chosen = self.districts_for(image) if districts is None else [(d, None) for d in districts]
+        chosen = ([(d, None) for d in districts] if districts is not None
+                  else self.districts_for(image, gsd_m, heading_deg))
         for district, prob in chosen:
             found += self.search(self.stores[district], image, gsd_m, poses, prob).run()
         if self.options.refine:

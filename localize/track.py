@@ -6,15 +6,22 @@ motion* (:mod:`localize.motion`: the ground's shift between consecutive frames, 
 heading and scaled by the altitude, with its covariance), or, where none is measured, by its
 velocity.
 
-* **Lost** (take-off, or after a track was lost): the frame is searched over the districts
-  the classifier's votes point to (every district without a classifier), at the compass
-  heading within its tolerance (:meth:`localize.locate.Locator.locate`). Each confident
-  answer (up to ``candidates`` of them, distinct places) agrees with a *hypothesis* (a filter
-  moved by the same motion) or starts one. The state is *tentative* while hypotheses wait.
+* **Lost** (take-off, or after a track was lost): the frame is searched over
+  ``search_districts`` districts: the leading hypothesis's, and the others taken in turn in the
+  order of the classifier's votes (a classifier that is sure and wrong cannot keep the right
+  district from being searched), at the compass heading within its tolerance
+  (:meth:`localize.locate.Locator.locate`). Each
+  confident answer (up to ``candidates`` of them, distinct places) agrees with a *hypothesis*
+  (a filter moved by the same motion) or starts one. The state is *tentative* while
+  hypotheses wait.
 * A hypothesis that answers from frames of their own agree with (``confirm_score``), through the
-  measured motion between them (each scores its confidence, halved if not its frame's best),
-  and that no rival comes close to (``confirm_margin``), becomes the **track**, on probation:
-  it reports no position until its next ``probation_fixes`` searches around it were all fixes.
+  measured motion between them (each scores its confidence, halved if not its frame's best;
+  nothing when the frame's two most confident answers tie, as a street grid's copies do),
+  that no rival comes close to (``confirm_margin``),
+  once every district has been searched since the track was lost, becomes the **track**, on
+  probation: it reports no position until ``probation_fixes`` searches around it were fixes,
+  and is dropped by a confident answer outside its gate or more searches than that without
+  a fix.
   A look-alike that does not move with the drone never gathers the score.
 * **Tracking**: the track predicts where the drone is; if a district's store holds the window
   about that position, the frame is searched only there, within three standard deviations
@@ -99,13 +106,23 @@ class TrackOptions:
         Confident answers in a row outside the track's gate before it is lost.
     candidates:
         Confident answers of a lost frame's search kept as hypotheses (best first).
+    search_districts:
+        Districts a lost frame's search covers: the leading hypothesis's, and the others taken
+        in turn, best first by the classifier's votes, so that every district is searched
+        within a few frames however wrong the votes are.
     confirm_score, confirm_margin:
         A hypothesis becomes the track when the answers that agree with it score
-        ``confirm_score`` (each its confidence, halved for an answer not its frame's best) and
-        it leads every rival by ``confirm_margin``.
+        ``confirm_score`` (each its confidence, halved for an answer not its frame's best;
+        nothing from a frame whose two most confident answers lie within ``tie_confidence``) and
+        it leads every rival by ``confirm_margin``, and not before every district has been
+        searched since the track was lost.
+    tie_confidence:
+        A lost frame whose two most confident answers (distinct places) are closer than this in
+        confidence scores no hypothesis.
     probation_fixes:
-        A new track reports no position until this many searches around it in a row were fixes
-        (one that is not drops it).
+        A new track reports no position until this many searches around it were fixes; a
+        confident answer outside its gate, or more searches in a row without a fix than this,
+        drops it.
     established_fixes:
         A lost track bounds where the drone can be found again only if it had this many fixes.
     hypotheses, hypothesis_s:
@@ -136,8 +153,10 @@ class TrackOptions:
     max_misses: int = 30
     max_contradictions: int = 3
     candidates: int = 3
+    search_districts: int = 2
     confirm_score: float = 2.5
     confirm_margin: float = 1.5
+    tie_confidence: float = 0.05
     probation_fixes: int = 2
     established_fixes: int = 10
     hypotheses: int = 8
@@ -248,9 +267,14 @@ class _Hypothesis:
     last: Candidate
 
 
-#: The spread of fixes (m, RMS about their mean) the motion's calibration needs: answers on the
-#: same ground share errors of about 10 m, which over a 50 m spread would turn it by 10 degrees.
-CALIBRATION_SPREAD_M = 150.0
+#: A fix's position error in the motion's calibration (m): answers on the same ground share errors
+#: of about 10 m, so fixes along a short stretch say little about the motion's turn and scale.
+CALIBRATION_FIX_M = 10.0
+#: The motion's scale error before it is calibrated (the altimeter's bias, as a fraction).
+SCALE_SIGMA = 0.06
+#: The motion's heading (degrees) and scale errors however well calibrated: the compass bias
+#: wanders faster than the fixes can follow, and they share their errors.
+LEAST_TURN_DEG, LEAST_SCALE = 5.0, 0.04
 #: Squared Mahalanobis distance a fix may lie from the prediction (99.9 % of a 2-D normal).
 GATE = 13.8
 
@@ -279,9 +303,12 @@ class Tracker:
         self.coast_m = 0.0  # metres flown since the track's last fix
         self.last_known: tuple[float, np.ndarray, float] | None = None  # (time, xy, sigma) of a lost track
         self.votes: deque[np.ndarray] = deque(maxlen=self.opt.votes)
+        self.searched: set[str] = set()  # districts searched whole since the track was lost
+        self.cycle: set[str] = set()  # those searched in the current turn (see search_districts)
         self.motion = MotionEstimator(self.opt.shift_sigma_px)
         self.correction = complex(1.0, 0.0)  # turns and scales the measured motion (see _calibrate)
-        self.calibrated = False
+        # the correction's standard errors: turn (radians), scale (fraction)
+        self.correction_sigma = (math.radians(self.opt.heading_tolerance_deg), SCALE_SIGMA)
         self.odometry = complex(0.0, 0.0)  # the motion summed since the start, uncorrected (m east + i north)
         self.odometry_pairs: deque[tuple[complex, complex]] = deque(maxlen=60)
         #: why searches could not run (the frame too small for a store's window ...), and how often
@@ -300,15 +327,34 @@ class Tracker:
         return float(lon), float(lat)
 
     # -- the districts to search when lost ---------------------------------------------------------
-    def _vote(self, image: np.ndarray) -> list[str]:
-        """The districts to search for a lost frame: the two best by the votes with this frame's
-        (every district without a classifier)."""
+    def _vote(self, image: np.ndarray, gsd_m: float, heading_deg: float | None) -> list[str]:
+        """The districts with a store, best first by the votes with this frame's (its north-up
+        view, :meth:`~localize.classifier.DistrictClassifier.predict_view`); in the stores' order
+        without a classifier (or any vote: a frame too small to classify adds none)."""
         clf = self.loc.classifier
         if clf is None:
             return list(self.loc.stores)
-        p = clf.predict_image(image, self.loc.classifier_backbone)
-        self.votes.append(np.log(np.clip(p, 1e-4, 1.0)))
-        return self._ranked()[:2]
+        try:
+            p = clf.predict_view(image, gsd_m, heading_deg, self.loc.classifier_backbone)
+        except QueryError as exc:
+            self.refusals[str(exc)] += 1
+        else:
+            self.votes.append(np.log(np.clip(p, 1e-4, 1.0)))
+        return self._ranked() or list(self.loc.stores)
+
+    def _turn(self, ranked: list[str]) -> list[str]:
+        """The districts a lost frame searches (``search_districts`` of them): the leading
+        hypothesis's, then the best by the votes of those not yet searched in this turn (a new
+        turn when none is left)."""
+        lead = self.hypotheses[0].last.district if self.hypotheses else None
+        first = [lead] if lead in ranked else []
+        left = [d for d in ranked if d not in self.cycle and d not in first]
+        if not left:
+            self.cycle.clear()
+            left = [d for d in ranked if d not in first]
+        chosen = (first + left)[:self.opt.search_districts]
+        self.cycle.update(chosen)
+        return chosen
 
     def _ranked(self) -> list[str]:
         """The districts with a store, best first by the summed votes (none before any vote)."""
@@ -350,11 +396,12 @@ class Tracker:
 
     # -- one frame -----------------------------------------------------------------------------
     def _motion(self, image: np.ndarray, heading_deg: float | None, gsd_m: float) -> Motion | None:
-        """The motion from the last frame, turned and scaled by the calibration (:meth:`_calibrate`);
-        its heading error is the compass tolerance and its scale error 6 % until calibrated."""
+        """The motion from the last frame, turned and scaled by the calibration (:meth:`_calibrate`),
+        with the calibration's errors as its heading and scale errors (at least LEAST_TURN_DEG and
+        LEAST_SCALE)."""
         c = self.correction
-        # the compass bias wanders and the fixes it is learned from share errors: 5 degrees left
-        sigmas = (5.0, 0.04) if self.calibrated else (self.opt.heading_tolerance_deg, 0.06)
+        turn, scale = self.correction_sigma
+        sigmas = (max(LEAST_TURN_DEG, math.degrees(turn)), max(LEAST_SCALE, scale))
         heading = None if heading_deg is None else (heading_deg - math.degrees(np.angle(c))) % 360.0
         m = self.motion.step(image, heading, gsd_m * abs(c), *sigmas)
         if m is None:
@@ -366,21 +413,25 @@ class Tracker:
 
     def _calibrate(self, answer: Candidate) -> None:
         """Learn how the compass turns and the altimeter scales the motion: a fix's position beside
-        the odometry summed to its frame; over fixes spanning CALIBRATION_SPREAD_M of flight (RMS about
-        their mean), the turn and scale that best map the odometry onto the fixes (least squares,
-        one complex number; turn within +-20 degrees, scale within 0.8-1.25)."""
+        the odometry summed to its frame; the turn and scale that best map the odometry onto the
+        fixes (about their means), one complex number 1 + scale + i turn, least squares with each
+        fix CALIBRATION_FIX_M off and a prior of no turn within the compass tolerance and no scale
+        within SCALE_SIGMA (so fixes along a short stretch move it little); kept within +-20
+        degrees and a scale of 0.8-1.25."""
         z = self._xy(answer.lon, answer.lat)
         self.odometry_pairs.append((self.odometry, complex(z[0], z[1])))
         if len(self.odometry_pairs) < 5:
             return
         o, x = (np.array(v) for v in zip(*self.odometry_pairs))
         do, dx = o - o.mean(), x - x.mean()
-        spread = float(np.sum(np.abs(do) ** 2))
-        if spread < len(o) * CALIBRATION_SPREAD_M ** 2:
-            return
-        c = complex(np.sum(np.conj(do) * dx) / spread)
+        # the data's precision is the same for both parts (a complex product turns and scales alike)
+        data = float(np.sum(np.abs(do) ** 2)) / CALIBRATION_FIX_M ** 2
+        fit = complex(np.sum(np.conj(do) * dx)) / CALIBRATION_FIX_M ** 2
+        turn_p, scale_p = math.radians(self.opt.heading_tolerance_deg) ** -2, SCALE_SIGMA ** -2
+        c = complex((fit.real + scale_p) / (data + scale_p), fit.imag / (data + turn_p))
         if abs(math.degrees(np.angle(c))) <= 20 and 0.8 <= abs(c) <= 1.25:
-            self.correction, self.calibrated = c, True
+            self.correction = c
+            self.correction_sigma = ((data + turn_p) ** -0.5, (data + scale_p) ** -0.5)
 
     def step(self, image: np.ndarray, time_s: float, heading_deg: float | None, altitude_m: float, fov_deg: float,
              frame: int = 0, name: str = "") -> FrameTrack:
@@ -473,29 +524,36 @@ class Tracker:
         self.track_fixes += fix
         if fix:
             self.coast_m = 0.0
-        if self.probation and not fix:  # a new track must show itself at once
-            self._drop(time_s, answer)
-        elif self.probation:
-            self.probation -= 1
+        if self.probation:  # a new track must show itself soon, and never be contradicted
+            self.probation -= fix
+            if contradicted or self.misses > opt.probation_fixes:
+                self._drop(time_s, answer)
         elif self.misses >= opt.max_misses or self.contradictions >= opt.max_contradictions:
             self._drop(time_s, answer)
         return "near", fix, answer
 
     def _lost_step(self, image: np.ndarray, gsd_m: float, heading_deg: float | None,
                    time_s: float) -> tuple[str, bool, Candidate | None]:
-        """A frame with no track ("search"): the classifier's districts searched whole; each
-        confident answer agrees with a hypothesis or starts one; a hypothesis enough answers
-        agree with becomes the track, on probation. Returns (mode, fix, answer)."""
+        """A frame with no track ("search"): the districts of this turn searched whole (see
+        ``search_districts``); each confident answer agrees with a hypothesis or starts one; a
+        hypothesis enough answers agree with becomes the track, on probation. Returns (mode,
+        fix, answer)."""
         opt = self.opt
-        found = self.search(image, gsd_m * self.altitude_scale, heading_deg, self._vote(image))
+        districts = self._turn(self._vote(image, gsd_m, heading_deg))
+        found = self.search(image, gsd_m * self.altitude_scale, heading_deg, districts)
+        self.searched.update(districts)
         answer = found[0] if found else None
         taken: set[int] = set()
         counted = [c for c in found if self._counts(c)][:opt.candidates]
+        # a frame whose two best answers are as confident says nothing about which place is right
+        # (a street grid answers alike in many places): its answers keep their hypotheses, unscored
+        sure = sorted((float(c.confidence) for c in counted), reverse=True)
+        tied = len(sure) > 1 and sure[0] - sure[1] < opt.tie_confidence
         for c in counted:
             z = self._xy(c.lon, c.lat)
             if not self._reachable(z, time_s):
                 continue
-            weight = float(c.confidence) * (1.0 if c is found[0] else 0.5)
+            weight = 0.0 if tied else float(c.confidence) * (1.0 if c is found[0] else 0.5)
             sigma = self.answer_sigma_m(c)
             fits = [(h.filter.gate(z, sigma), k) for k, h in enumerate(self.hypotheses) if k not in taken]
             g, k = min(fits, default=(math.inf, -1))
@@ -512,7 +570,9 @@ class Tracker:
         if not self.hypotheses:
             return "search", False, answer
         best, rival = self.hypotheses[0], max((h.score for h in self.hypotheses[1:]), default=0.0)
-        if best.score >= opt.confirm_score and best.score - rival >= opt.confirm_margin and best.last_s == time_s:
+        whole = self.searched >= set(self.loc.stores)  # no district left that might hold a better place
+        if (whole and best.score >= opt.confirm_score and best.score - rival >= opt.confirm_margin
+                and best.last_s == time_s):
             self.track, self.misses, self.contradictions = best.filter, 0, 0
             self.probation, self.track_fixes, self.coast_m = opt.probation_fixes, 0, 0.0
             self.hypotheses = []
@@ -534,6 +594,7 @@ class Tracker:
             if answer is not None:
                 self.hypotheses.append(_Hypothesis(self.track, 1.0, time_s, answer))
         self.track, self.misses, self.contradictions, self.probation = None, 0, 0, 0
+        self.searched.clear()
 
     def _reachable(self, z: np.ndarray, time_s: float) -> bool:
         """Whether a position (local metres) can be reached at the speed limit from where a
@@ -595,7 +656,8 @@ def track_flight(flight: Flight, locator: Locator | Callable[[float], Locator], 
             ft.single = True
             gsd_m = gsd_from_camera(r.altitude_m, r.fov_deg, image.shape[1])
             skip = solo._pick(gsd_m * image.shape[1])
-            c = None if skip else next(iter(solo.search(image, gsd_m, heading_deg, solo._vote(image))), None)
+            districts = [] if skip else solo._vote(image, gsd_m, heading_deg)[:2]
+            c = next(iter(solo.search(image, gsd_m, heading_deg, districts)), None)
             if c is not None:
                 ft.single_lon, ft.single_lat, ft.single_district = c.lon, c.lat, c.district
                 ft.single_confidence = c.confidence

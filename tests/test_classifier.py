@@ -63,6 +63,39 @@ def test_build_classifier_stage(city, tmp_path, run_dus):
     assert abs(sum(line["probabilities"].values()) - 1) < 1e-4
 
 
+def test_a_turned_frame_is_classified_as_the_model_saw_its_windows(city):
+    """A camera frame is shown to the classifier north-up, cut to the model's window at its ground
+    scale: a frame turned 40 degrees and wider than the window is shown (and classified as) the
+    north-up window itself; a frame smaller than half the window is refused."""
+    import rasterio
+
+    from localize.errors import QueryError
+
+    build(city, stages=["classifier"], backbone="efficientnet-lite0")
+    cat = DistrictCatalog.open(city)
+    clf = DistrictClassifier.load(cat.city_artefacts()["classifier"].path)
+    b = clf.backbone()
+    px_m, win = clf.meta["window_m"] / clf.meta["window_px"], clf.meta["window_px"]
+    with rasterio.open(cat.district("heliopolis").artefacts["query-map"].path) as ds:
+        rgb = np.moveaxis(ds.read([1, 2, 3]), 0, -1)
+    gsd_m = px_m  # the query map is at the model's scale
+    cy, cx = rgb.shape[0] // 2, rgb.shape[1] // 2
+    north_up = rgb[cy - win // 2:cy + win // 2, cx - win // 2:cx + win // 2]
+    # the frame's top points 40 degrees east of north: the ground turned 40 degrees anticlockwise
+    turned = cv2.warpAffine(rgb, cv2.getRotationMatrix2D((cx, cy), 40.0, 1.0), rgb.shape[1::-1],
+                            flags=cv2.INTER_LINEAR)
+    frame = turned[cy - 384:cy + 384, cx - 384:cx + 384]  # holds the turned window, corners and all
+    size = clf.meta["input_px"]
+    shown = cv2.resize(north_up, (size, size), interpolation=cv2.INTER_AREA).astype(np.float32)
+    assert np.abs(clf.view(frame, gsd_m, 40.0) - shown).mean() < 6  # grey levels: interpolation only
+    assert np.abs(clf.view(frame, gsd_m, -40.0) - shown).mean() > 20  # turned the wrong way
+    want = clf.predict_image(north_up, b)
+    got = clf.predict_view(frame, gsd_m, 40.0, b)
+    assert np.abs(got - want).max() < 0.1, (got, want)
+    with pytest.raises(QueryError, match="too small to classify"):
+        clf.predict_view(frame[:200, :200], gsd_m, 0.0, b)
+
+
 def test_sweep_writes_table_and_figure(city, tmp_path, run_dus):
     out = tmp_path / "sweep"
     code, stdout, err = run_dus(["sweep", "-c", str(city), "--windows", "200,300", "--out-dir", str(out),

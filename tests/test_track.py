@@ -173,3 +173,43 @@ def test_store_windows_are_recorded_and_checked(tmp_path, run_dus):
                                 "30.00", "--reference", "esri", "--query", "bing", *flag])
         assert code == 2 and "local GeoTIFFs" in err and len(err.splitlines()) == 1, err
     assert "giza" not in DistrictCatalog.open(tmp_path / "a").slugs()
+
+
+def test_lost_frames_search_every_district_in_turn():
+    """A lost frame searches the best ``search_districts`` by the votes that this turn has not
+    searched yet, so a classifier that is sure and wrong cannot keep a district unsearched."""
+    from localize.track import Tracker, TrackOptions
+
+    tracker = Tracker(lambda footprint_m: None, TrackOptions(search_districts=2))
+    ranked = ["a", "b", "c", "d", "e"]
+    turns = [tracker._turn(ranked) for _ in range(4)]
+    assert turns == [["a", "b"], ["c", "d"], ["e"], ["a", "b"]]
+    assert tracker._turn(["e", "d", "c", "b", "a"]) == ["e", "d"]  # the votes order what is left
+
+
+
+@pytest.mark.parametrize("step_m, learnt", [(10.0, True), (1.0, False)])
+def test_the_motion_is_calibrated_by_fixes_spread_enough(step_m, learnt):
+    """The turn and scale that map the odometry onto the fixes are learnt from fixes spread along
+    the flight (300 m: the true 4 degrees and 4 %, to within 2 degrees), while fixes along 30 m,
+    whose shared errors would swing them, leave them near the prior (no turn, no scale) and
+    unsure."""
+    from types import SimpleNamespace
+
+    from localize.track import Tracker
+
+    tracker = Tracker(lambda footprint_m: None)
+    tracker._xy(-99.14, 47.02)  # the local plane's origin
+    true = 1.04 * np.exp(1j * math.radians(4.0))
+    for k in range(30):
+        ground = complex(step_m * k, 0.3 * step_m * k)
+        tracker.odometry = ground / true  # as the uncorrected compass and altimeter measure it
+        lon, lat = tracker._lonlat(np.array([ground.real, ground.imag]))
+        tracker._calibrate(SimpleNamespace(lon=lon, lat=lat))
+    c = tracker.correction
+    if learnt:
+        assert abs(c - true) < 0.01 and tracker.correction_sigma[0] < math.radians(2.0)
+    else:
+        # barely moved, and still unsure: the motion keeps most of its uncalibrated errors
+        assert abs(c - 1) < 0.04 and tracker.correction_sigma[0] > math.radians(5.0)
+        assert tracker.correction_sigma[1] > 0.04
