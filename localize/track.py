@@ -541,7 +541,7 @@ class Tracker:
         opt = self.opt
         districts = self._turn(self._vote(image, gsd_m, heading_deg))
         found = self.search(image, gsd_m * self.altitude_scale, heading_deg, districts)
-        self.searched.update(districts)
+        self.searched.update(districts)  # tried: one the frame is too small for would block every confirmation
         answer = found[0] if found else None
         taken: set[int] = set()
         counted = [c for c in found if self._counts(c)][:opt.candidates]
