@@ -13,7 +13,6 @@ import copy
 import dataclasses
 import hashlib
 import json
-import math
 import zipfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -29,7 +28,7 @@ from geotiles.files import atomic_output, atomic_write_text, dumps_json
 from .backbones import Backbone, check_compatible, load_backbone, tensor_digest
 from .errors import ModelError, QueryError
 from .features import Grid
-from .views import to_network
+from .views import north_up_side_m, to_network
 
 
 def check_districts(names: Iterable[str], classes: Sequence[str]) -> None:
@@ -202,8 +201,7 @@ class DistrictClassifier:
         model's ground scale, as the model saw its windows (a whole frame resized would show it
         the ground smaller, and turned): (S, S, 3) uint8, S the model's input or less."""
         window_m, window_px = self.meta["window_m"], self.meta["window_px"]
-        a = math.radians(heading_deg or 0.0)
-        side_m = min(window_m, 0.97 * min(image.shape[:2]) * gsd_m / (abs(math.cos(a)) + abs(math.sin(a))))
+        side_m = min(window_m, 0.97 * north_up_side_m(image, gsd_m, heading_deg))
         self.check_ground_size(side_m, "the frame's north-up view")
         input_px = int(self.meta.get("input_px", 224))
         px_m = window_m / window_px  # ground metres per pixel of the model's windows

@@ -63,12 +63,18 @@ class Windowed(Protocol):
     gsd_m: float
 
 
+def north_up_side_m(image: np.ndarray, gsd_m: float, heading_deg: float | None) -> float:
+    """The side (ground m) of the largest north-up square about the centre of an image of
+    ``gsd_m`` ground metres per pixel whose top points to ``heading_deg`` (clockwise from north)."""
+    a = math.radians(heading_deg or 0.0)
+    return min(image.shape[:2]) * gsd_m / (abs(math.cos(a)) + abs(math.sin(a)))
+
+
 def covers(image: np.ndarray, gsd_m: float, store: Windowed, heading_deg: float | None) -> bool:
     """Whether the image holds the store's north-up window about its centre when turned from
     ``heading_deg`` (3% short is tolerated)."""
-    a = math.radians(heading_deg or 0.0)
     need_m = store.grid.window_px * store.gsd_m
-    return min(image.shape[:2]) * gsd_m / (abs(math.cos(a)) + abs(math.sin(a))) >= 0.97 * need_m
+    return north_up_side_m(image, gsd_m, heading_deg) >= 0.97 * need_m
 
 
 def to_network(image: np.ndarray, gsd_m: float, store: Windowed, heading_deg: float | None,
@@ -91,7 +97,7 @@ def to_network(image: np.ndarray, gsd_m: float, store: Windowed, heading_deg: fl
     h, w = image.shape[:2]
     a = math.radians(heading_deg or 0.0)
     if not covers(image, gsd_m, store, heading_deg):
-        side_m = min(h, w) * gsd_m / (abs(math.cos(a)) + abs(math.sin(a)))
+        side_m = north_up_side_m(image, gsd_m, heading_deg)
         raise QueryError(f"the query covers {side_m:.0f} m, the store's windows {need_m:.0f} m: "
                          "use a store built with a smaller --window, or a wider image")
     crop = need_m / gsd_m  # query px the window spans
