@@ -179,7 +179,8 @@ def main() -> None:
     from localize.backbones import load_backbone
     from localize.classifier import DistrictClassifier
     from localize.flight import Camera, FlightPlan, fly, random_path, read_flight
-    from localize.track import TrackOptions, summarize, track_flight
+    from localize.loop import track_flight
+    from localize.track import TrackOptions, summarize
     from localize.trackreport import write_track
 
     altitude = args.altitude or (120.0 if args.data == "joplin" else 333.0)

@@ -201,7 +201,8 @@ def flight_stage(out: Path, *, single_every: int = SINGLE_EVERY, log: Callable[[
 
     from localize.backbones import load_backbone
     from localize.flight import FlightPlan, fly, read_flight
-    from localize.track import TrackOptions, summarize, track_flight
+    from localize.loop import track_flight
+    from localize.track import TrackOptions, summarize
     from localize.trackreport import write_track
 
     from .build import INDEX_PARAMS

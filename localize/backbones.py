@@ -61,8 +61,8 @@ class Preprocessing:
         if self.channel_order == "BGR":
             x = x.flip(1)
         x = x * self.scale
-        mean = torch.tensor(self.mean, dtype=x.dtype).view(1, 3, 1, 1)
-        std = torch.tensor(self.std, dtype=x.dtype).view(1, 3, 1, 1)
+        mean = torch.tensor(self.mean, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
+        std = torch.tensor(self.std, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
         return (x - mean) / std
 
     def to_dict(self) -> dict:
@@ -253,14 +253,39 @@ def build_efficientnet_lite(spec: BackboneSpec, weights: str) -> tuple[nn.Module
     return EfficientNetTaps(net), "packaged", TORCHVISION
 
 
+#: The devices a backbone runs on (``auto``: CUDA where there is one, else Apple's MPS, else the CPU).
+DEVICES = ("auto", "cpu", "cuda", "mps")
+
+
+def resolve_device(device: str = "auto") -> torch.device:
+    """The torch device ``device`` names (one of :data:`DEVICES`, or ``cuda:N``);
+    :class:`UnknownBackbone` for one this machine does not have, saying what it has."""
+    mps = getattr(torch.backends, "mps", None)
+    has_mps = bool(mps is not None and mps.is_available())
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "mps" if has_mps else "cpu")
+    kind = device.split(":")[0]
+    if kind not in DEVICES[1:]:
+        raise UnknownBackbone(f"unknown device {device!r}: use one of {', '.join(DEVICES)}")
+    if kind == "cuda" and not torch.cuda.is_available():
+        raise UnknownBackbone(f"no CUDA device here (torch {torch.__version__}, "
+                              f"{'a CPU build' if torch.version.cuda is None else 'CUDA ' + torch.version.cuda}): "
+                              "use --device cpu, or install a CUDA build of torch (see the README)")
+    if kind == "mps" and not has_mps:
+        raise UnknownBackbone("no Apple MPS device here: use --device cpu")
+    return torch.device(device)
+
+
 @dataclass
 class Backbone:
-    """A frozen feature extractor with its preprocessing, built from its :class:`BackboneSpec`."""
+    """A frozen feature extractor with its preprocessing, built from its :class:`BackboneSpec`,
+    on a torch ``device``: images go in and maps come out on the CPU whatever the device."""
 
     spec: BackboneSpec
     weights: str
     preprocessing: Preprocessing
     module: nn.Module
+    device: torch.device = torch.device("cpu")
 
     @property
     def name(self) -> str:
@@ -308,12 +333,12 @@ class Backbone:
         """Feature maps of several taps from one forward pass: {tap: (N, C, h, w)}."""
         for t in taps:
             self.check_tap(t)
-        x = self.preprocessing(images)
+        x = self.preprocessing(images.to(self.device))
         if self.spec.channels_last:
             # channels-last convolutions are 7-20% faster on CPU (oneDNN); callers get contiguous maps
             x = x.contiguous(memory_format=torch.channels_last)
         out = self.module(x, tuple(self.taps[t].index for t in taps))
-        return {t: out[self.taps[t].index].contiguous() for t in taps}
+        return {t: out[self.taps[t].index].contiguous().cpu() for t in taps}
 
 
 def check_compatible(recorded: dict, backbone: Backbone) -> None:
@@ -327,8 +352,10 @@ def check_compatible(recorded: dict, backbone: Backbone) -> None:
             )
 
 
-def load_backbone(name: str = DEFAULT_BACKBONE, weights: str = "auto") -> Backbone:
-    """A frozen, eval-mode backbone, one of :data:`localize.registry.BACKBONES`, built by its spec's builder."""
+def load_backbone(name: str = DEFAULT_BACKBONE, weights: str = "auto", device: str = "cpu") -> Backbone:
+    """A frozen, eval-mode backbone, one of :data:`localize.registry.BACKBONES`, built by its spec's
+    builder, on ``device`` (:func:`resolve_device`)."""
+    where = resolve_device(device)
     import importlib
 
     spec = backbone_spec(name)
@@ -339,4 +366,4 @@ def load_backbone(name: str = DEFAULT_BACKBONE, weights: str = "auto") -> Backbo
     module.eval()
     for p in module.parameters():
         p.requires_grad_(False)
-    return Backbone(spec, tag, prep, module)
+    return Backbone(spec, tag, prep, module.to(where), where)

@@ -355,7 +355,7 @@ def _fine_tune(backbone: Backbone, clf: DistrictClassifier, data: TrainingData, 
 
     xs, ys = zip(*[maps(data.train, data.split, v)[:2] for v in range(data.views + 1)])
     x, y = torch.from_numpy(np.concatenate(xs)), torch.from_numpy(np.concatenate(ys))
-    tail = copy.deepcopy(nn.Sequential(*backbone.module.features[VGG16_LAST_BLOCK:]))
+    tail = copy.deepcopy(nn.Sequential(*backbone.module.features[VGG16_LAST_BLOCK:])).cpu()  # tuned on the CPU
     for p in tail.parameters():
         p.requires_grad_(True)
     head = copy.deepcopy(clf.head)

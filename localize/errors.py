@@ -50,3 +50,17 @@ class IncompleteBatch(QueryError):
 
 class EmptyEvaluation(QueryError):
     """An evaluation in which no query could be evaluated (every window refused); the message says why."""
+
+
+class FootageError(FlightError):
+    """Footage that cannot be read as given: a video that is corrupt or not a video, telemetry
+    whose times do not match its frames, a live source that cannot be opened."""
+
+
+class OffNadir(QueryError):
+    """A frame whose camera looks too far off nadir to be warped to a nadir view (the message
+    gives the angle and the limit)."""
+
+
+class LinkError(LocalizeError, OSError):
+    """A MAVLink or NMEA link that cannot be opened, or that failed while sending."""

@@ -53,6 +53,8 @@ FRAME_PX = 640
 #: The colour of ground no map covers (bare land), and how much it varies.
 BARE_RGB = (186, 170, 136)
 FLIGHT_FILE, CAMERAS_FILE, POSES_FILE, FRAMES_DIR = "flight.json", "cameras.csv", "poses.geojson", "frames"
+#: Written beside a flight whose frames went through a distorting lens (``fly(..., lens=)``).
+CALIBRATION_FILE = "calibration.yaml"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -109,6 +111,8 @@ class FramePose:
     heading_deg: float
     district: str | None = None
     outside: bool = False  # off the area where the maps can localize a frame (no miss when lost)
+    pitch_deg: float = 0.0  # the gimbal's, off nadir towards the frame's top (localize.perspective)
+    roll_deg: float = 0.0
 
     @property
     def image(self) -> str:
@@ -117,13 +121,16 @@ class FramePose:
 
 @dataclass(frozen=True)
 class Reading:
-    """What the drone knows when it takes a frame: its compass and altimeter readings."""
+    """What the drone knows when it takes a frame: its compass and altimeter readings, and its
+    gimbal's pitch and roll off nadir (degrees, :mod:`localize.perspective`)."""
 
     image: str
     time_s: float
     heading_deg: float
     altitude_m: float
     fov_deg: float
+    pitch_deg: float = 0.0
+    roll_deg: float = 0.0
 
 
 # -- paths ---------------------------------------------------------------------------------
@@ -240,6 +247,10 @@ class FlightPlan:
     camera: Camera = field(default_factory=Camera)
     faults: Faults = field(default_factory=Faults)
     seed: int = 0
+    #: the gimbal's pitch off nadir towards the frame's top (degrees), and how far it jitters
+    #: either side of it from frame to frame (uniform, seeded); the telemetry reports it
+    pitch_deg: float = 0.0
+    pitch_jitter_deg: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "path", tuple(check_path(self.path)))
@@ -249,6 +260,16 @@ class FlightPlan:
         if self.speed_mps is not None:
             check_quantity("speed_mps", self.speed_mps, error=FlightError)
         check_quantity("tilt_deg", self.faults.tilt_deg, "the camera's ", error=FlightError)
+        for name in ("pitch_deg", "pitch_jitter_deg"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and abs(v) <= 60):
+                raise FlightError(f"{name} must lie within +-60 degrees, got {v}")
+        # the frame's far edge (half the field of view beyond the pitch, along the diagonal) must see the ground
+        far = math.degrees(math.atan(math.hypot(1, 1) * math.tan(math.radians(self.camera.fov_deg / 2))))
+        if abs(self.pitch_deg) + self.pitch_jitter_deg + far >= 85:
+            raise FlightError(f"a camera {abs(self.pitch_deg) + self.pitch_jitter_deg:.0f} degrees off nadir with a "
+                              f"{self.camera.fov_deg:.0f} degree field of view sees the horizon: pitch it down, or "
+                              "narrow the field of view")
         if not 0 <= self.seed < 2 ** 63:
             raise FlightError(f"seed must be a whole number from 0 to 2**63 - 1, got {self.seed}")
 
@@ -265,8 +286,12 @@ class FlightPlan:
         d = self.speed * t
         keep = d <= path_length_m(self.path) + 1e-6
         lon, lat, head = sample_path(self.path, d[keep])
-        return [FramePose(i, float(t[i]), float(lon[i]), float(lat[i]), self.camera.altitude_m, float(head[i]))
-                for i in range(int(keep.sum()))]
+        n = int(keep.sum())
+        pitch = np.full(n, float(self.pitch_deg))
+        if self.pitch_jitter_deg:
+            pitch += np.random.default_rng([self.seed, 3]).uniform(-self.pitch_jitter_deg, self.pitch_jitter_deg, n)
+        return [FramePose(i, float(t[i]), float(lon[i]), float(lat[i]), self.camera.altitude_m, float(head[i]),
+                          pitch_deg=float(pitch[i])) for i in range(n)]
 
     def readings(self, poses: list[FramePose]) -> list[Reading]:
         """The compass and altimeter readings of each frame (seeded faults)."""
@@ -278,7 +303,7 @@ class FlightPlan:
         alt_bias = _wander(rng, t, f.altitude_bias)
         alt = [p.altitude_m * (1 + b + (rng.normal(0, f.altitude_noise) if f.altitude_noise else 0.0))
                for p, b in zip(poses, alt_bias)]
-        return [Reading(p.image, p.time_s, float(h % 360.0), float(a), self.camera.fov_deg)
+        return [Reading(p.image, p.time_s, float(h % 360.0), float(a), self.camera.fov_deg, p.pitch_deg, p.roll_deg)
                 for p, h, a in zip(poses, heading, alt)]
 
 
@@ -316,21 +341,14 @@ class FrameRenderer:
 
     def render(self, pose: FramePose, faults: Faults, rng: np.random.Generator) -> tuple[np.ndarray, float]:
         """The frame (size, size, 3) uint8 at ``pose``, and the share of it the maps cover."""
+        from .perspective import ground_homography
+
         s = self.camera.size_px
-        g = self.camera.gsd_m(pose.altitude_m)
-        tilt, tilt_dir = math.radians(rng.uniform(0, faults.tilt_deg)), rng.uniform(0, 2 * math.pi)
-        # frame px -> ground metres east/north of the drone: the frame's top points to the heading;
-        # a tilted camera looks off nadir and sees the ground in slight perspective
-        h = math.radians(pose.heading_deg)
-        c = (s - 1) / 2
-        f_px = (s / 2) / math.tan(math.radians(self.camera.fov_deg) / 2)
-        p = math.tan(tilt) / f_px
-        persp = (np.array([[1, 0, 0], [0, 1, 0], [p * math.cos(tilt_dir), p * math.sin(tilt_dir), 1]])
-                 @ np.array([[1, 0, -c], [0, 1, -c], [0, 0, 1]]))  # centred frame px, in perspective
-        look = pose.altitude_m * math.tan(tilt)
-        ground = np.array([[g * math.cos(h), -g * math.sin(h), look * math.sin(tilt_dir + h)],
-                           [-g * math.sin(h), -g * math.cos(h), look * math.cos(tilt_dir + h)],
-                           [0, 0, 1]]) @ persp  # (u, v, 1) -> (east, north, 1), projective
+        # the gimbal's pitch and roll, and the tilt fault (its error, in a random direction)
+        tilt, tilt_dir = rng.uniform(0, faults.tilt_deg), rng.uniform(0, 2 * math.pi)
+        pitch, roll = pose.pitch_deg + tilt * math.cos(tilt_dir), pose.roll_deg + tilt * math.sin(tilt_dir)
+        # frame px -> ground metres east/north of the drone: the frame's top points to the heading
+        ground = ground_homography(s, self.camera.fov_deg, pose.altitude_m, pose.heading_deg, pitch, roll)
         out = np.zeros((s, s, 3), np.float32)
         covered = np.zeros((s, s), bool)
         for m in self.maps.values():
@@ -420,14 +438,16 @@ class FlightSummary:
 
 
 def fly(plan: FlightPlan, maps: dict[str, DistrictMap], out_dir: str | Path, *, overwrite: bool = False,
-        progress: Callable[[str, int, int], None] | None = None, area=None) -> FlightSummary:
+        progress: Callable[[str, int, int], None] | None = None, area=None, lens=None) -> FlightSummary:
     """Render a flight into ``out_dir`` (see the module's docstring for its files).
 
     The folder is written beside itself under a temporary name and renamed when complete;
     an existing folder is replaced only with ``overwrite``, and only if it is a flight folder.
     A path that passes over no district map is refused before anything is written. With
     ``area`` (a shapely geometry, lon/lat: where the maps can localize a frame), a frame whose
-    centre lies off it is marked ``outside`` in the truth and has no district.
+    centre lies off it is marked ``outside`` in the truth and has no district. With ``lens`` (a
+    :class:`localize.lens.Calibration` of the camera's frames), each frame is recorded through it
+    (distorted) and the calibration is written beside the frames (``calibration.yaml``).
     """
     out = Path(out_dir)
     if out.is_symlink():
@@ -453,6 +473,10 @@ def fly(plan: FlightPlan, maps: dict[str, DistrictMap], out_dir: str | Path, *, 
         for i, pose in enumerate(poses):
             rng = np.random.default_rng([plan.seed, 2, pose.index])
             img, share = renderer.render(pose, plan.faults, rng)
+            if lens is not None:
+                from .lens import distort
+
+                img = distort(img, lens)
             covered += int(share >= 0.5)
             ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
             if not ok:
@@ -461,10 +485,15 @@ def fly(plan: FlightPlan, maps: dict[str, DistrictMap], out_dir: str | Path, *, 
             if progress:
                 progress("frames", i + 1, len(poses))
         _write_cameras(tmp / CAMERAS_FILE, readings)
+        if lens is not None:
+            from .lens import write_calibration
+
+            write_calibration(tmp / CALIBRATION_FILE, lens)
         _write_poses(tmp / POSES_FILE, poses, plan)
         doc = {"path": [list(p) for p in plan.path], "frames": len(poses), "speed_mps": plan.speed,
                "rate_hz": plan.rate_hz, "camera": asdict(plan.camera), "faults": asdict(plan.faults),
-               "seed": plan.seed, "length_m": path_length_m(plan.path)}
+               "seed": plan.seed, "length_m": path_length_m(plan.path),
+               "pitch_deg": plan.pitch_deg, "pitch_jitter_deg": plan.pitch_jitter_deg}
         atomic_write_text(tmp / FLIGHT_FILE, dumps_json(doc, indent=2) + "\n")
         _move_in(tmp, out)
     finally:
@@ -492,16 +521,21 @@ def _move_in(tmp: Path, out: Path) -> None:
             old.unlink()
     for name in sorted(new):
         os.replace(tmp / FRAMES_DIR / name, out / FRAMES_DIR / name)
-    for name in (CAMERAS_FILE, POSES_FILE, FLIGHT_FILE):  # flight.json last: it marks the folder complete
-        os.replace(tmp / name, out / name)
+    if not (tmp / CALIBRATION_FILE).exists():
+        (out / CALIBRATION_FILE).unlink(missing_ok=True)  # an earlier flight's lens is not this one's
+    for name in (CAMERAS_FILE, POSES_FILE, CALIBRATION_FILE, FLIGHT_FILE):  # flight.json last: it marks it complete
+        if (tmp / name).exists():
+            os.replace(tmp / name, out / name)
 
 
 def _write_cameras(path: Path, readings: list[Reading]) -> None:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["image", "time", "heading", "altitude", "fov"])
+    gimbal = any(r.pitch_deg or r.roll_deg for r in readings)  # the columns only where the camera tilts
+    w.writerow(["image", "time", "heading", "altitude", "fov"] + (["pitch", "roll"] if gimbal else []))
     for r in readings:
-        w.writerow([r.image, f"{r.time_s:.3f}", f"{r.heading_deg:.3f}", f"{r.altitude_m:.3f}", f"{r.fov_deg:.3f}"])
+        w.writerow([r.image, f"{r.time_s:.3f}", f"{r.heading_deg:.3f}", f"{r.altitude_m:.3f}", f"{r.fov_deg:.3f}"]
+                   + ([f"{r.pitch_deg:.3f}", f"{r.roll_deg:.3f}"] if gimbal else []))
     atomic_write_text(path, buf.getvalue())
 
 
@@ -510,15 +544,17 @@ def _write_poses(path: Path, poses: list[FramePose], plan: FlightPlan) -> None:
               "properties": {"role": "path"}}]
     feats += [point_feature(p.lon, p.lat, {"frame": p.index, "image": p.image, "time_s": p.time_s,
                                            "altitude_m": p.altitude_m, "heading_deg": p.heading_deg,
+                                           "pitch_deg": p.pitch_deg, "roll_deg": p.roll_deg,
                                            "district": p.district, "outside": p.outside}) for p in poses]
     atomic_write_text(path, dumps_json(feature_collection(feats)) + "\n")
 
 
 def flight_files(root: str | Path) -> list[Path]:
-    """A flight folder's own files: ``cameras.csv``, ``poses.geojson``, ``flight.json`` and the
-    ``frames`` folder (what :func:`fly` writes and tracking reads: no other output may be one)."""
+    """A flight folder's own files: ``cameras.csv``, ``poses.geojson``, ``calibration.yaml``,
+    ``flight.json`` and the ``frames`` folder (what :func:`fly` writes and tracking reads: no other
+    output may be one)."""
     root = Path(root)
-    return [root / CAMERAS_FILE, root / POSES_FILE, root / FLIGHT_FILE, root / FRAMES_DIR]
+    return [root / CAMERAS_FILE, root / POSES_FILE, root / CALIBRATION_FILE, root / FLIGHT_FILE, root / FRAMES_DIR]
 
 
 @dataclass(frozen=True)
@@ -563,6 +599,7 @@ def read_flight(root: str | Path) -> Flight:
             image = (row.get("image") or "").strip()
             t, alt, fov = float(row["time"]), float(row["altitude"]), float(row["fov"])
             head = float(row["heading"]) if (row.get("heading") or "").strip() else math.nan
+            pitch, roll = (float(row[k]) if (row.get(k) or "").strip() else 0.0 for k in ("pitch", "roll"))
         except (KeyError, TypeError, ValueError):
             raise FlightError(f"{table} line {n}: needs image, time, altitude and fov numbers") from None
         if not image or not (root / image).is_file():
@@ -571,7 +608,9 @@ def read_flight(root: str | Path) -> Flight:
             raise FlightError(f"{table} line {n}: time must be a finite number of seconds, got {t}")
         check_quantity("altitude_m", alt, f"{table} line {n}: ", FlightError)
         check_quantity("fov_deg", fov, f"{table} line {n}: ", FlightError)
-        readings.append(Reading(image, t, head, alt, fov))
+        if not (math.isfinite(pitch) and math.isfinite(roll)):
+            raise FlightError(f"{table} line {n}: pitch and roll must be finite degrees")
+        readings.append(Reading(image, t, head, alt, fov, pitch, roll))
     if any(b.time_s <= a.time_s for a, b in itertools.pairwise(readings)):
         raise FlightError(f"{table}: frame times must increase")
     truth = None
@@ -586,7 +625,8 @@ def read_flight(root: str | Path) -> Flight:
                     lon, lat = f["geometry"]["coordinates"][:2]
                     by_image[p["image"]] = FramePose(int(p["frame"]), float(p["time_s"]), float(lon), float(lat),
                                                      float(p["altitude_m"]), float(p["heading_deg"]), p.get("district"),
-                                                     bool(p.get("outside", False)))
+                                                     bool(p.get("outside", False)), float(p.get("pitch_deg", 0.0)),
+                                                     float(p.get("roll_deg", 0.0)))
         except (OSError, UnicodeDecodeError, ValueError, TypeError, KeyError, AttributeError) as exc:
             raise FlightError(f"{poses} is damaged ({type(exc).__name__}: {exc}): it holds the flight's truth; fly it "
                               f"again, or move it away to track without errors in metres") from None

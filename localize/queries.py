@@ -73,12 +73,8 @@ class CameraReading:
 _XMP_TAG = re.compile(rb'drone-dji:(\w+)\s*=\s*"([^"]*)"|<drone-dji:(\w+)>([^<]*)</drone-dji:\w+>')
 
 
-def image_metadata(path: str | Path) -> CameraReading:
-    """The camera reading an image's own metadata holds: heading from DJI-style XMP
-    (``drone-dji:GimbalYawDegree``, else ``FlightYawDegree``), height above take-off from
-    ``drone-dji:RelativeAltitude``, and the field of view from the EXIF 35 mm equivalent focal
-    length (or focal length and focal-plane resolution). GPS altitude is above sea level, not the
-    ground, so it is not used."""
+def dji_xmp(path: str | Path) -> dict[str, str]:
+    """An image's DJI-style XMP fields (``drone-dji:NAME``, as attributes or elements): {NAME: text}."""
     path = Path(path)
     try:
         head = path.read_bytes()[:1 << 20]  # XMP and EXIF live in the first segments
@@ -88,6 +84,17 @@ def image_metadata(path: str | Path) -> CameraReading:
     for m in _XMP_TAG.finditer(head):
         key, value = (m.group(1), m.group(2)) if m.group(1) else (m.group(3), m.group(4))
         xmp[key.decode(errors="replace")] = value.decode(errors="replace").strip()
+    return xmp
+
+
+def image_metadata(path: str | Path) -> CameraReading:
+    """The camera reading an image's own metadata holds: heading from DJI-style XMP
+    (``drone-dji:GimbalYawDegree``, else ``FlightYawDegree``), height above take-off from
+    ``drone-dji:RelativeAltitude``, and the field of view from the EXIF 35 mm equivalent focal
+    length (or focal length and focal-plane resolution). GPS altitude is above sea level, not the
+    ground, so it is not used."""
+    path = Path(path)
+    xmp = dji_xmp(path)
 
     def number(key: str) -> float | None:
         try:

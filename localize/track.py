@@ -52,15 +52,13 @@ from pyproj import Transformer
 
 from geotiles.geodesy import geodesic_m
 
-from .errors import QueryError
-from .flight import Flight
+from .errors import OffNadir, QueryError
+from .gnss import RADIUS95, TrackState
 from .locate import Locator
 from .motion import Motion, MotionEstimator
-from .queries import gsd_from_camera, read_image
+from .perspective import MAX_OFF_NADIR_DEG, nadir_view
+from .queries import gsd_from_camera
 from .search import Candidate
-
-#: The 95 % radius of a circular 2-D normal, in standard deviations (sqrt of chi2(2, 0.95)).
-RADIUS95 = 2.4477
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -434,20 +432,29 @@ class Tracker:
             self.correction_sigma = ((data + turn_p) ** -0.5, (data + scale_p) ** -0.5)
 
     def step(self, image: np.ndarray, time_s: float, heading_deg: float | None, altitude_m: float, fov_deg: float,
-             frame: int = 0, name: str = "") -> FrameTrack:
+             frame: int = 0, name: str = "", pitch_deg: float = 0.0, roll_deg: float = 0.0) -> FrameTrack:
         """Track one frame (RGB (H, W, 3) uint8) from its readings: compass ``heading`` (degrees,
-        None if unknown), ``altitude_m`` above the ground, horizontal ``fov_deg``."""
+        None if unknown), ``altitude_m`` above the ground, horizontal ``fov_deg``, and the
+        camera's pitch and roll off nadir (degrees, :mod:`localize.perspective`): a tilted frame
+        is warped to its nadir view first; one more than 30 degrees off is not searched."""
         t0 = time.perf_counter()
         opt = self.opt
         gsd_m = gsd_from_camera(altitude_m, fov_deg, image.shape[1])
         dt = 0.0 if self.last_time is None else time_s - self.last_time
         self.last_time = time_s
+        tilted = False
+        try:
+            image = nadir_view(image, fov_deg, pitch_deg, roll_deg)
+        except OffNadir:
+            self.refusals[f"frames more than {MAX_OFF_NADIR_DEG:.0f} degrees off nadir"] += 1
+            self.motion.reset()  # the next frame's motion would span this one's interval too
+            tilted = True
         motion, motion_ms = None, None
-        if opt.motion:
+        if opt.motion and not tilted:
             t1 = time.perf_counter()
             motion = self._motion(image, heading_deg, gsd_m)
             motion_ms = 1000 * (time.perf_counter() - t1)
-        unsearchable = self._pick(gsd_m * image.shape[1])
+        unsearchable = tilted or self._pick(gsd_m * image.shape[1])
         for f in [self.track] + [h.filter for h in self.hypotheses]:
             if f is None:
                 continue
@@ -463,14 +470,16 @@ class Tracker:
             self.track.p[:2, :2] += np.eye(2) * k ** 2 * (self.coast_m ** 2 - before ** 2)
         self.hypotheses = [h for h in self.hypotheses if time_s - h.last_s <= opt.hypothesis_s
                            and h.filter.sigma_m <= 4 * opt.lost_sigma_m]
-        if self.track is not None and self.track.sigma_m > opt.lost_sigma_m:
-            self._drop(time_s, None)
         if unsearchable:  # no store fits this frame: the filters moved, nothing is searched
             mode, fix, answer = "coast", False, None
         elif self.track is not None:
             mode, fix, answer = self._tracking_step(image, gsd_m, heading_deg, time_s)
         else:
             mode, fix, answer = self._lost_step(image, gsd_m, heading_deg, time_s)
+        # lost when too unsure even after this frame's search (frames far apart, as when the loop
+        # skips frames it cannot keep up with, move it far before the search can fix it)
+        if self.track is not None and self.track.sigma_m > opt.lost_sigma_m:
+            self._drop(time_s, None)
         out = FrameTrack(
             frame=frame, image=name, time_s=time_s, state="lost", mode=mode, fix=fix, lon=None, lat=None,
             sigma_m=None, district=None, confidence=None if answer is None else answer.confidence,
@@ -482,8 +491,7 @@ class Tracker:
             out.lon, out.lat = self._lonlat(self.track.x[:2])
             out.sigma_m = math.hypot(self.track.sigma_m, opt.shared_sigma_m)
             out.radius95_m = RADIUS95 * out.sigma_m
-            out.district = None if self.loc is None else (self.loc.covering(out.lon, out.lat)
-                                                          or self._inside(out.lon, out.lat))
+            out.district = self.district_at(out.lon, out.lat)
         else:
             out.state = "tentative" if self.hypotheses or self.track is not None else "lost"
             out.fix = False  # a track on probation takes answers, but vouches for none yet
@@ -491,6 +499,18 @@ class Tracker:
             out.district = answer.district if self._counts(answer) else None if self.loc is None else self._voted()
         out.seconds = time.perf_counter() - t0
         return out
+
+    def state(self, time_s: float, frame: int = -1, confidence: float | None = None) -> TrackState:
+        """The filter after the frame at ``time_s`` as :class:`~localize.gnss.TrackState`: a fix
+        only for a confirmed track past its probation (what a tracking frame reports)."""
+        if self.track is None or self.probation:
+            return TrackState(time_s, False, frame=frame, confidence=confidence)
+        lon, lat = self._lonlat(self.track.x[:2])
+        # the plane's axes are east and north at its centre; over a flight's few km they turn by
+        # well under a degree, so its velocity is taken as east and north where the drone is
+        return TrackState(time_s, True, lon, lat, float(self.track.x[2]), float(self.track.x[3]),
+                          tuple(tuple(float(v) for v in row) for row in self.track.p), self.opt.shared_sigma_m,
+                          self.opt.accel_mps2, frame, confidence)
 
     def _tracking_step(self, image: np.ndarray, gsd_m: float, heading_deg: float | None,
                        time_s: float) -> tuple[str, bool, Candidate | None]:
@@ -614,6 +634,13 @@ class Tracker:
         return (answer is not None and answer.confidence is not None and answer.confidence >= least
                 and self.loc.inland(answer))
 
+    def district_at(self, lon: float, lat: float) -> str | None:
+        """The district at (lon, lat): the one whose store covers it, else whose map holds it
+        (even where no whole window fits), else None."""
+        if self.loc is None:
+            return None
+        return self.loc.covering(lon, lat) or self._inside(lon, lat)
+
     def _inside(self, lon: float, lat: float) -> str | None:
         """The district whose map holds (lon, lat), even where no whole window fits."""
         for name, st in self.loc.stores.items():
@@ -635,38 +662,25 @@ class Tracker:
             self.altitude_scale = float(np.clip(self.altitude_scale * answer.scale ** 0.5, 0.8, 1.25))
 
 
-def track_flight(flight: Flight, locator: Locator | Callable[[float], Locator], options: TrackOptions | None = None,
-                 progress: Callable[[str, int, int], None] | None = None,
-                 tracker: Tracker | None = None) -> list[FrameTrack]:
-    """Track every frame of a flight folder (see :class:`Tracker`: ``locator`` may pick a locator by
-    each frame's footprint; ``tracker``, if given, is used:
-    its :attr:`Tracker.refusals` say which searches could not run); with ``single_frame``, each
-    frame is also localized on its own. Errors are geodesic metres to the true poses, when the
-    folder holds them."""
-    opt = options or TrackOptions()
-    tracker = tracker or Tracker(locator, opt)
-    solo = Tracker(locator, TrackOptions(**{**asdict(opt), "votes": 1})) if opt.single_frame else None
-    out = []
-    n = len(flight.readings)
-    for k, r in enumerate(flight.readings):
-        image = read_image(flight.image_path(k))
-        heading_deg = None if not math.isfinite(r.heading_deg) else r.heading_deg
-        ft = tracker.step(image, r.time_s, heading_deg, r.altitude_m, r.fov_deg, frame=k, name=r.image)
-        if solo is not None and k % max(1, opt.single_every) == 0:
-            ft.single = True
-            gsd_m = gsd_from_camera(r.altitude_m, r.fov_deg, image.shape[1])
-            skip = solo._pick(gsd_m * image.shape[1])
-            districts = [] if skip else solo._vote(image, gsd_m, heading_deg)[:2]
-            c = next(iter(solo.search(image, gsd_m, heading_deg, districts)), None)
-            if c is not None:
-                ft.single_lon, ft.single_lat, ft.single_district = c.lon, c.lat, c.district
-                ft.single_confidence = c.confidence
-        if flight.truth is not None:
-            add_truth(ft, flight.truth[k])
-        out.append(ft)
-        if progress:
-            progress("frames", k + 1, n)
-    return out
+class SingleFrames:
+    """Localizes every ``single_every``-th frame on its own too (a full search over the two districts
+    the classifier votes for), to report beside the track: ``single(frame_track, footage_frame)``."""
+
+    def __init__(self, locator: Locator | Callable[[float], Locator], options: TrackOptions) -> None:
+        self.solo = Tracker(locator, TrackOptions(**{**asdict(options), "votes": 1}))
+        self.every = max(1, options.single_every)
+
+    def __call__(self, ft: FrameTrack, fr) -> None:
+        if fr.index % self.every:
+            return
+        ft.single = True
+        gsd_m = gsd_from_camera(fr.altitude_m, fr.fov_deg, fr.image.shape[1])
+        skip = self.solo._pick(gsd_m * fr.image.shape[1])
+        districts = [] if skip else self.solo._vote(fr.image, gsd_m, fr.heading_deg)[:2]
+        c = next(iter(self.solo.search(fr.image, gsd_m, fr.heading_deg, districts)), None)
+        if c is not None:
+            ft.single_lon, ft.single_lat, ft.single_district = c.lon, c.lat, c.district
+            ft.single_confidence = c.confidence
 
 
 def add_truth(ft: FrameTrack, pose) -> None:

@@ -127,3 +127,18 @@ def test_corrupt_model_is_refused(tmp_path):
         DistrictClassifier.load(tmp_path / "m.pt")
     with pytest.raises(ModelError):
         DistrictClassifier.load(tmp_path / "absent.pt")
+
+
+def test_the_device_is_a_choice_and_an_absent_one_is_refused(vgg, tmp_path, run_dus):
+    """``auto`` is the CPU on a machine without a GPU, and features come back on the CPU; a device
+    the machine lacks is one line, exit 2, naming what it has."""
+    from localize.backbones import resolve_device
+
+    want = "cuda" if torch.cuda.is_available() else "cpu"
+    assert resolve_device("auto").type in (want, "mps")
+    img = torch.from_numpy(np.random.default_rng(0).integers(0, 255, (1, 3, 64, 64), dtype=np.uint8))
+    assert vgg.device.type == "cpu" and vgg.features(img, "block3_conv3").device.type == "cpu"
+    if not torch.cuda.is_available():
+        (tmp_path / "map.tif").write_bytes(b"")  # refused before it is read
+        code, _, err = run_dus(["index", tmp_path / "map.tif", "-o", tmp_path / "s.h5", "--device", "cuda"])
+        assert code == 2 and "no CUDA device here" in err and len(err.splitlines()) == 1, err

@@ -15,6 +15,7 @@ from .options import (
     FiniteFloat,
     backbone_option,
     catalog_option,
+    device_option,
     existing_file,
     logger,
     out_dir_option,
@@ -40,6 +41,7 @@ model_option = click.option("--model", "model_path", required=True, type=click.P
 @output_option
 @backbone_option()
 @weights_option
+@device_option
 @click.option("--tap", type=click.Choice(TAPS), default=None, help="Backbone layer to pool [default: the last one].")
 @views_option
 @click.option("--epochs", type=click.IntRange(1), default=300, show_default=True)
@@ -49,8 +51,8 @@ model_option = click.option("--model", "model_path", required=True, type=click.P
 @seed_option
 @overwrite_option
 @quiet_option
-def train_cmd(train_path, val_path, output, backbone, weights, tap, views, epochs, lr, fine_tune, tune_epochs, seed,
-              overwrite, quiet):
+def train_cmd(train_path, val_path, output, backbone, weights, device, tap, views, epochs, lr, fine_tune, tune_epochs,
+              seed, overwrite, quiet):
     """Train a district classifier (frozen backbone, pooled features, dense layer, Adam)."""
     from geotiles.files import check_not_input, check_output_path
     from localize.backbones import load_backbone
@@ -58,7 +60,7 @@ def train_cmd(train_path, val_path, output, backbone, weights, tap, views, epoch
 
     check_output_path(output, overwrite)
     check_not_input(output, [train_path, val_path])
-    b = load_backbone(backbone, weights)
+    b = load_backbone(backbone, weights, device)
     if tap is not None:
         b.check_tap(tap)  # before any work
     clf, hist = train_classifier(b, train_path, val_path, tap=tap, views=views, epochs=epochs, lr=lr, seed=seed,

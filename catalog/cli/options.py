@@ -143,6 +143,10 @@ def backbone_option(default: str = DEFAULT_BACKBONE, help: str = "Backbone netwo
     return click.option("--backbone", type=click.Choice(BACKBONES), default=default, show_default=True, help=help)
 
 
+device_option = click.option(
+    "--device", default="cpu", show_default=True, type=click.Choice(("auto", "cpu", "cuda", "mps")),
+    help="Where the backbone runs: auto is CUDA where there is a GPU, else Apple's MPS, else the CPU.")
+
 weights_option = click.option(
     "--weights", default="auto", show_default=True, metavar="[" + "|".join(WEIGHTS) + "|PATH]",
     help="Backbone weights: auto (torchvision's file if cached, else packaged), packaged, torchvision, or a "
