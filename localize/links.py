@@ -31,6 +31,8 @@ from .gnss import FIX_3D, GnssFix, gps_week, nmea_sentences
 
 #: MAVLink ids of an onboard computer.
 ONBOARD_COMPONENT = 191
+#: The network kinds of MAVLink URL pymavlink opens (a serial device is a path).
+MAVLINK_SCHEMES = ("udpout", "udpin", "udp", "udpbcast", "tcp", "tcpin")
 #: Readings older than this (s) are not used.
 STALE_S = 2.0
 #: GPS_INPUT's "unknown" dilution of precision (UINT16_MAX, as MAVLink defines it).
@@ -72,6 +74,10 @@ class MavlinkLink:
 
         self.url = url
         device, baud = _split_device(url, baud)
+        scheme, _, rest = device.partition(":")
+        if not (device.startswith(("/", "COM")) or (scheme in MAVLINK_SCHEMES and rest.count(":") == 1)):
+            raise LinkError(f"{url} is not a MAVLink URL: give udpout:HOST:PORT, udpin:HOST:PORT, tcp:HOST:PORT, "
+                            "tcpin:HOST:PORT or a serial DEVICE[,BAUD]")
         try:
             self.conn = mavutil.mavlink_connection(device, baud=baud, source_system=system,
                                                    source_component=component, dialect="common",

@@ -288,6 +288,7 @@ def test_bad_footage_and_links_are_one_line(demo_flight, tmp_path, run_dus):
         "does not match": [video, "--srt", short],
         "not a video": [tmp_path / "bad.mp4", "--fov", "94", "--altitude", "300"],
         "cannot open the MAVLink link": [video, "--mavlink", "udpin:256.0.0.1:14550"],
+        "is not a MAVLink URL": [video, "--mavlink", "udp-127.0.0.1-14550"],
         "cannot open the NMEA output": [video, "--nmea", tmp_path / "no-such-tty"],
         "message log": [video, "--log", tmp_path / "log.txt"],
         "off nadir": [video, "--srt", steep],
