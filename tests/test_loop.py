@@ -398,3 +398,37 @@ def test_a_lens_calibration_round_trips_and_undoes_its_distortion(demo_flight, t
     (tmp_path / "bad.yaml").write_text("%YAML:1.0\nimage_width: 640\n")
     with pytest.raises(ValueError, match="camera_matrix"):
         read_calibration(tmp_path / "bad.yaml")
+
+
+@pytest.mark.slow
+def test_a_real_flight_from_video_sends_no_wrong_fix(shared_data, tmp_path, run_dus):
+    """A short random flight over the NAIP pair with the gimbal jittering +-15 degrees, as H.264 and
+    its SRT, tracked by ``dus track --mavlink`` to a loopback peer: it converges, the messages say
+    no fix before, and none is more than 50 m off the truth at its moment."""
+    d = shared_data / "naip"
+    cat, fl, video = tmp_path / "cat", tmp_path / "fl", tmp_path / "fl.mp4"
+    for args in (["catalog", "init", "-c", cat],
+                 ["catalog", "add", "naip", "-c", cat, "--reference", d / "m_4709963_se_14_1_20100629.tif",
+                  "--query", d / "m_4709963_se_14_1_20200831.tif"],
+                 ["build", "-c", cat, "--stage", "index", "-q"],
+                 ["fly", "-c", cat, "--random", "--frames", "30", "--speed", "20", "--seed", "1",
+                  "--pitch-jitter-deg", "15", "--video", video, "--out-dir", fl, "-q"]):
+        code, _, err = run_dus(args)
+        assert code == 0, (args, err)
+    peer = _Peer()
+    try:
+        code, out, err = run_dus(["track", video, "-c", cat, "--refine", "--mavlink", f"udpout:127.0.0.1:{peer.port}",
+                                  "-o", tmp_path / "tr.geojson", "-q"])
+        time.sleep(0.3)
+    finally:
+        peer.close()
+    assert code == 0, err
+    assert json.loads(out)["converged_at"] is not None
+    t, lon, lat = _truth(fl)
+    msgs = [m for _, m in peer.got]
+    t0 = msgs[0].time_usec / 1e6
+    first = next(k for k, m in enumerate(msgs) if m.fix_type > 0)
+    assert all(m.fix_type == 0 for m in msgs[:first])
+    errors = [GEOD.inv(np.interp(s, t, lon), np.interp(s, t, lat), m.lon / 1e7, m.lat / 1e7)[2]
+              for m in msgs[first:] if m.fix_type > 0 and (s := m.time_usec / 1e6 - t0) <= t[-1]]
+    assert len(errors) >= 40 and max(errors) <= 50, max(errors)
