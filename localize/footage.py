@@ -32,8 +32,8 @@ import numpy as np
 
 from .errors import FootageError
 from .flight import Flight, FramePose, read_flight
-from .queries import FILM_DIAGONAL_MM, read_image
-from .telemetry import TelemetryRecord, focal_35mm, match_times, read_srt, write_srt
+from .queries import film_width_mm, focal_35mm_from_fov, read_image
+from .telemetry import TelemetryRecord, match_times, read_srt, write_srt
 
 #: Suffixes read as video files.
 VIDEO_SUFFIXES = (".mp4", ".mov", ".mkv", ".avi", ".m4v", ".ts")
@@ -424,7 +424,7 @@ def write_video(flight_dir: str | Path, video: str | Path, *, codec: str | None 
                 index=k + 1, start_s=t0, end_s=t1, frame=k + 1, rel_alt_m=r.altitude_m,
                 yaw_deg=None if not math.isfinite(r.heading_deg) else r.heading_deg,
                 pitch_deg=r.pitch_deg - 90.0, roll_deg=r.roll_deg,
-                focal_35mm=focal_35mm(r.fov_deg, first.shape[1], first.shape[0]),
+                focal_35mm=focal_35mm_from_fov(r.fov_deg, first.shape[1], first.shape[0]),
                 lat=None if pose is None else pose.lat, lon=None if pose is None else pose.lon, stamp=stamp))
         srt_path = video.with_suffix(".SRT")
         write_srt(srt_path, records)
@@ -457,8 +457,8 @@ def write_photos(flight_dir: str | Path, out_dir: str | Path, quality: int = 90)
         # 14 for 14.26 would turn the field of view by a degree)
         from PIL.TiffImagePlugin import IFDRational
 
-        sensor_mm = FILM_DIAGONAL_MM * w / math.hypot(w, h)
-        sub[0x920A] = IFDRational(round(focal_35mm(r.fov_deg, w, h) * 10000), 10000)  # FocalLength
+        sensor_mm = film_width_mm(w, h)
+        sub[0x920A] = IFDRational(round(focal_35mm_from_fov(r.fov_deg, w, h) * 10000), 10000)  # FocalLength
         sub[0xA20E] = IFDRational(round(w / sensor_mm * 10000), 10000)  # FocalPlaneXResolution, px per mm
         sub[0xA210] = 4  # FocalPlaneResolutionUnit: mm
         t = VIDEO_EPOCH + dt.timedelta(seconds=r.time_s)

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from .errors import FootageError
+from .perspective import focal_px
 
 
 @dataclass(frozen=True)
@@ -32,8 +33,7 @@ class Calibration:
     @classmethod
     def pinhole(cls, width: int, height: int, fov_deg: float, distortion=(0.0, 0.0, 0.0, 0.0, 0.0)) -> Calibration:
         """The centred camera of a horizontal field of view, with the given distortion."""
-        f = (width / 2) / math.tan(math.radians(fov_deg) / 2)
-        c = ((width - 1) / 2, (height - 1) / 2)
+        f, c = focal_px(width, fov_deg), ((width - 1) / 2, (height - 1) / 2)
         k = ((f, 0.0, c[0]), (0.0, f, c[1]), (0.0, 0.0, 1.0))
         return cls(k, tuple(float(v) for v in distortion), width, height)
 

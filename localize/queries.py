@@ -36,11 +36,22 @@ def gsd_from_camera(altitude_m: float, fov_deg: float, width_px: int) -> float:
     return 2 * altitude_m * math.tan(math.radians(fov_deg) / 2) / width_px
 
 
+def film_width_mm(width_px: int, height_px: int) -> float:
+    """The width (mm) of a frame of this shape on 35 mm film, matched on the diagonal: what a
+    "35 mm equivalent" focal length is relative to, for any aspect ratio."""
+    return FILM_DIAGONAL_MM * width_px / math.hypot(width_px, height_px)
+
+
 def fov_from_focal_35mm(focal_35mm: float, width_px: int, height_px: int) -> float:
     """Horizontal field of view (degrees) from a 35 mm equivalent focal length (matched on the
     diagonal, so it holds for any aspect ratio)."""
-    width_mm = FILM_DIAGONAL_MM * width_px / math.hypot(width_px, height_px)
-    return math.degrees(2 * math.atan(width_mm / (2 * focal_35mm)))
+    return math.degrees(2 * math.atan(film_width_mm(width_px, height_px) / (2 * focal_35mm)))
+
+
+def focal_35mm_from_fov(fov_deg: float, width_px: int, height_px: int) -> float:
+    """The 35 mm equivalent focal length (mm) of a horizontal field of view (degrees): the inverse
+    of :func:`fov_from_focal_35mm`."""
+    return film_width_mm(width_px, height_px) / (2 * math.tan(math.radians(fov_deg) / 2))
 
 
 @dataclass(frozen=True)

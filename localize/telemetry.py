@@ -22,7 +22,6 @@ shot while GPS was up, never used to localize). A missing value is None.
 from __future__ import annotations
 
 import datetime as dt
-import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +29,7 @@ from pathlib import Path
 from geotiles.files import atomic_write_text
 
 from .errors import FootageError
-from .queries import FILM_DIAGONAL_MM
+from .queries import fov_from_focal_35mm
 
 _PAIR = re.compile(r"([A-Za-z_]+)\s*:\s*([-+]?\d+(?:\.\d+)?)")
 _STAMP = re.compile(r"\d{4}-\d{2}-\d{2}[ T]\d{2}:\d{2}:\d{2}(?:[.,]\d+)?")
@@ -67,14 +66,7 @@ class TelemetryRecord:
         focal length."""
         if not self.focal_35mm or self.focal_35mm <= 0:
             return None
-        width_mm = FILM_DIAGONAL_MM * width_px / math.hypot(width_px, height_px)
-        return math.degrees(2 * math.atan(width_mm / (2 * self.focal_35mm)))
-
-
-def focal_35mm(fov_deg: float, width_px: int, height_px: int) -> float:
-    """The 35 mm equivalent focal length (mm) of a horizontal field of view (degrees)."""
-    width_mm = FILM_DIAGONAL_MM * width_px / math.hypot(width_px, height_px)
-    return width_mm / (2 * math.tan(math.radians(fov_deg) / 2))
+        return fov_from_focal_35mm(self.focal_35mm, width_px, height_px)
 
 
 def _number(pairs: dict[str, float], *keys: str) -> float | None:
