@@ -201,7 +201,8 @@ class VideoFootage(Footage):
         heading = r.yaw_deg if r is not None and r.yaw_deg is not None else self.heading_deg
         alt = r.rel_alt_m if r is not None and r.rel_alt_m is not None else self.altitude_m
         pitch, roll = (0.0, 0.0) if r is None or r.pitch_deg is None else r.off_nadir_deg
-        pitch = self.pitch_deg if (r is None or r.pitch_deg is None) and self.pitch_deg is not None else pitch
+        if (r is None or r.pitch_deg is None) and self.pitch_deg is not None:  # --pitch, where the SRT has none
+            pitch = self.pitch_deg
         truth = None
         if r is not None and r.lat is not None and r.lon is not None:
             truth = FramePose(k, t, r.lon, r.lat, alt or math.nan, heading if heading is not None else math.nan,

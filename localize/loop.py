@@ -129,9 +129,7 @@ class DroneLoop:
                                        "an autopilot link that sends it")
                 self.missing[name] = self.missing.get(name, 0) + 1
                 return None, None, amsl
-        image, fov = fr.image, fr.fov_deg
-        if self.opt.calibration is not None:
-            image, fov = undistort(image, self.opt.calibration), self.opt.calibration.fov_deg()
+        image = fr.image if self.opt.calibration is None else undistort(fr.image, self.opt.calibration)
         ft = self.tracker.step(image, fr.time_s, heading, alt, fov, frame=fr.index, name=fr.name,
                                pitch_deg=fr.pitch_deg, roll_deg=fr.roll_deg)
         if self.on_frame is not None:

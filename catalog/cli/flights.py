@@ -194,8 +194,6 @@ def track_cmd(source, root, srt_path, fov, altitude, calibration_path, pitch_deg
     check_output_path(output, overwrite)
     if output.suffix.lower() not in (".geojson", ".json"):
         raise click.UsageError("--output must be a .geojson file")
-    if log_path is not None:
-        check_output_path(log_path, overwrite)
     cat = DistrictCatalog.open(root)
     outputs = track_outputs(output) + ([log_path] if log_path else [])
     for out in outputs:
