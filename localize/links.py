@@ -231,7 +231,8 @@ LOG_COLUMNS = ("unix_s", "flight_s", "frame", "fix_type", "lat", "lon", "alt_ams
 
 class MessageLog:
     """Every fix sent, one record each, flushed as it goes: GeoJSON text sequences (``.geojsons``,
-    ``.geojsonl``, ``.jsonl``: a Point for a fix, a null geometry for no fix) or CSV (``.csv``)."""
+    ``.geojsonl``, ``.jsonl``: a Point for a fix, a null geometry for no fix) or CSV (``.csv``).
+    Closed with no record in it (bad input found at the first frame), it leaves no file."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
@@ -239,6 +240,7 @@ class MessageLog:
         if suffix not in (".geojsons", ".geojsonl", ".jsonl", ".csv"):
             raise LinkError(f"a message log is .geojsons (GeoJSON text sequence) or .csv, got {self.path.name}")
         self.csv = suffix == ".csv"
+        self.records = 0
         try:
             self._fh = open(self.path, "w", encoding="utf-8", newline="")
         except OSError as exc:
@@ -257,9 +259,13 @@ class MessageLog:
             doc = {"type": "Feature", "geometry": geom, "properties": {k: row[k] for k in LOG_COLUMNS}}
             self._fh.write("\x1e" + json.dumps(doc, allow_nan=False) + "\n")
         self._fh.flush()
+        self.records += 1
 
     def close(self) -> None:
+        """Close the log; one that holds no message (the run failed before sending any) is removed."""
         self._fh.close()
+        if not self.records:
+            self.path.unlink(missing_ok=True)
 
 
 def read_log(path: str | Path) -> list[dict]:

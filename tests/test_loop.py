@@ -292,11 +292,20 @@ def test_bad_footage_and_links_are_one_line(demo_flight, tmp_path, run_dus):
         "cannot open the NMEA output": [video, "--nmea", tmp_path / "no-such-tty"],
         "message log": [video, "--log", tmp_path / "log.txt"],
         "off nadir": [video, "--srt", steep],
+        "has no altitude": [video, "--srt", short.with_name("none.SRT"), "--fov", "94"],
     }
+    write_srt(short.with_name("none.SRT"), [replace(r, rel_alt_m=None) for r in read_srt(srt)])
     for needle, args in cases.items():
-        code, _, err = run_dus(["track", *args, "-c", cat, "-o", tmp_path / "tr.geojson", "-q"])
+        log = tmp_path / "sent.csv"
+        logged = [] if "--log" in args else ["--log", log]
+        code, _, err = run_dus(["track", *args, *logged, "-c", cat, "-o", tmp_path / "tr.geojson", "-q"])
         assert code == 2 and needle in err and len(err.splitlines()) == 1, (needle, err)
         assert not (tmp_path / "tr.geojson").exists()
+        if needle == "off nadir":  # the log is what was sent: no fix, frame after frame
+            assert all(r.split(",")[3] == "0" for r in log.read_text().splitlines()[1:])
+            log.unlink()
+        else:  # a run refused before it sent anything leaves no log
+            assert not log.exists(), needle
 
 
 def test_photos_carry_their_readings_and_a_watched_folder_takes_them_as_they_land(demo_flight, tmp_path):
