@@ -197,6 +197,7 @@ def test_cli_refuses_bad_flights(demo_flight, tmp_path, run_dus):
         "no district": ["--path", _line(tmp_path, [[10.0, 50.0], [10.01, 50.0]], "far.geojson")],
         "altitude": ["--random", "--altitude", "0"],
         "fov": ["--random", "--fov", "180"],
+        "sees the horizon": ["--random", "--pitch-deg", "25", "--pitch-jitter-deg", "10"],
     }
     for needle, args in cases.items():
         code, _, err = run_dus(["fly", "-c", cat, *args, "--frames", "5", "--out-dir", tmp_path / "f"])

@@ -293,7 +293,9 @@ def test_bad_footage_and_links_are_one_line(demo_flight, tmp_path, run_dus):
         "message log": [video, "--log", tmp_path / "log.txt"],
         "off nadir": [video, "--srt", steep],
         "has no altitude": [video, "--srt", short.with_name("none.SRT"), "--fov", "94"],
+        "camera_matrix": [video, "--calibration", tmp_path / "bad.yaml"],
     }
+    (tmp_path / "bad.yaml").write_text("%YAML:1.0\nimage_width: 640\n")
     write_srt(short.with_name("none.SRT"), [replace(r, rel_alt_m=None) for r in read_srt(srt)])
     for needle, args in cases.items():
         log = tmp_path / "sent.csv"

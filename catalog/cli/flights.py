@@ -205,7 +205,7 @@ def track_cmd(source, root, srt_path, fov, altitude, calibration_path, pitch_deg
         inputs = flight_files(path) if (path / "cameras.csv").is_file() else [path]
     else:
         inputs = [path, srt_path]
-    check_not_input(outputs, [*inputs, *cat.files()])
+    check_not_input(outputs, [*inputs, calibration_path, *cat.files()])
     maps = reference_maps(cat)  # checked before the work: a map gone is one line now, not after every frame
     footage = open_footage(source, srt_path, watch=watch, fov_deg=fov, altitude_m=altitude, pitch_deg=pitch_deg)
     if calibration_path is None and path.is_dir() and (path / "calibration.yaml").is_file():
