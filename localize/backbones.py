@@ -38,6 +38,7 @@ from geotiles.files import atomic_output, cache_dir
 
 from .errors import PreprocessingMismatch, UnknownBackbone, WeightsNotFound
 from .registry import DEFAULT_BACKBONE, WEIGHTS, BackboneSpec, Tap, backbone_spec
+from .runtimes import Runtime, TorchRuntime, make_runtime
 
 _VGG16_CFG = [64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512, "M", 512, 512, 512, "M"]
 #: sha256 of the packaged conv weights (tensors in key order, float32 little-endian bytes).
@@ -286,6 +287,12 @@ class Backbone:
     preprocessing: Preprocessing
     module: nn.Module
     device: torch.device = torch.device("cpu")
+    #: where the forward pass runs (:mod:`localize.runtimes`) [default: the module itself, fp32]
+    runtime: Runtime | None = None
+
+    def __post_init__(self) -> None:
+        if self.runtime is None:
+            self.runtime = TorchRuntime(self.module, self.device)
 
     @property
     def name(self) -> str:
@@ -337,7 +344,7 @@ class Backbone:
         if self.spec.channels_last:
             # channels-last convolutions are 7-20% faster on CPU (oneDNN); callers get contiguous maps
             x = x.contiguous(memory_format=torch.channels_last)
-        out = self.module(x, tuple(self.taps[t].index for t in taps))
+        out = self.runtime.run(x, tuple(sorted({self.taps[t].index for t in taps})))
         return {t: out[self.taps[t].index].contiguous().cpu() for t in taps}
 
 
@@ -352,9 +359,11 @@ def check_compatible(recorded: dict, backbone: Backbone) -> None:
             )
 
 
-def load_backbone(name: str = DEFAULT_BACKBONE, weights: str = "auto", device: str = "cpu") -> Backbone:
+def load_backbone(name: str = DEFAULT_BACKBONE, weights: str = "auto", device: str = "cpu",
+                  runtime: str = "torch", precision: str = "fp32") -> Backbone:
     """A frozen, eval-mode backbone, one of :data:`localize.registry.BACKBONES`, built by its spec's
-    builder, on ``device`` (:func:`resolve_device`)."""
+    builder, on ``device`` (:func:`resolve_device`), its forward pass run by ``runtime`` at
+    ``precision`` (:func:`localize.runtimes.make_runtime`)."""
     where = resolve_device(device)
     import importlib
 
@@ -366,4 +375,5 @@ def load_backbone(name: str = DEFAULT_BACKBONE, weights: str = "auto", device: s
     module.eval()
     for p in module.parameters():
         p.requires_grad_(False)
-    return Backbone(spec, tag, prep, module.to(where), where)
+    module = module.to(where)
+    return Backbone(spec, tag, prep, module, where, make_runtime(runtime, precision, module, where, name))

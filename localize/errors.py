@@ -62,5 +62,9 @@ class OffNadir(QueryError):
     gives the angle and the limit)."""
 
 
+class RuntimeUnavailable(LocalizeError, ValueError):
+    """A backbone runtime or precision that is unknown, not installed, or not for this device."""
+
+
 class LinkError(LocalizeError, OSError):
     """A MAVLink or NMEA link that cannot be opened, or that failed while sending."""

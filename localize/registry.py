@@ -125,6 +125,9 @@ FAST_BACKBONE = "efficientnet-lite0"
 DEFAULT_TAP = BACKBONE_SPECS[DEFAULT_BACKBONE].store_tap
 #: Named weight sets (besides a PATH to a state dict).
 WEIGHTS = ("auto", "packaged", "torchvision")
+#: What runs a backbone's forward pass, and its arithmetic (:mod:`localize.runtimes`).
+RUNTIMES = ("torch", "onnxruntime", "openvino")
+PRECISIONS = ("fp32", "bf16")
 
 #: Every tap name any backbone knows.
 TAPS = tuple(dict.fromkeys(t for s in BACKBONE_SPECS.values() for t in s.taps))

@@ -24,5 +24,5 @@ case "${DUS_TORCH:-cpu}" in
     *) echo "DUS_TORCH must be cpu or cuda, got ${DUS_TORCH}" >&2; exit 2 ;;
 esac
 .venv/bin/python -m pip install -q "${where[@]}" "torch==2.13.0"
-.venv/bin/python -m pip install -q -e ".[ml,cluster,drone,test]"
+.venv/bin/python -m pip install -q -e ".[ml,fast,cluster,drone,test]"
 echo "$want" > "$stamp"

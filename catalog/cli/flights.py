@@ -11,8 +11,8 @@ from geotiles.files import dumps_json
 
 from .options import (
     FiniteFloat,
+    backbone_run_options,
     catalog_option,
-    device_option,
     existing_file,
     out_dir_option,
     output_option,
@@ -154,13 +154,13 @@ def fly_cmd(root, path_file, random_path, altitude, fov, size_px, frames, speed,
 @click.option("--alt-amsl", "alt_amsl_m", type=FiniteFloat(), default=None,
               help="Altitude above sea level to report, m, where neither the autopilot nor the telemetry "
                    "gives one [default: 2-D fixes].")
-@device_option
+@backbone_run_options
 @output_option
 @overwrite_option
 @quiet_option
 def track_cmd(source, root, srt_path, fov, altitude, calibration_path, pitch_deg, refine, heading_tolerance_deg,
               min_confidence, single_frame, mavlink_url, nmea_dest, rate_hz, log_path, watch, realtime, coast_s,
-              alt_amsl_m, device, output, overwrite, quiet):
+              alt_amsl_m, device, runtime, precision, output, overwrite, quiet):
     """Localize every frame of SOURCE from its frames and readings, fused over time, and send the
     fixes to an autopilot (--mavlink, --nmea) as they come.
 
@@ -220,7 +220,7 @@ def track_cmd(source, root, srt_path, fov, altitude, calibration_path, pitch_deg
     clf = DistrictClassifier.load(model) if model else None
     opts = TrackOptions(heading_tolerance_deg=heading_tolerance_deg, min_confidence=min_confidence,
                         single_frame=single_frame)
-    backbone = load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"], device)
+    backbone = load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"], device, runtime, precision)
     links, log = [], None
     try:
         if mavlink_url:

@@ -22,7 +22,7 @@ import click
 from geotiles.errors import DusError, first_line
 from geotiles.files import printable
 from geotiles.samplers import MIN_WINDOW_PX
-from localize.registry import BACKBONES, DEFAULT_BACKBONE, WEIGHTS
+from localize.registry import BACKBONES, DEFAULT_BACKBONE, PRECISIONS, RUNTIMES, WEIGHTS
 
 #: The type of every window option: at least the one minimum all stages accept.
 WINDOW_PX = click.IntRange(min=MIN_WINDOW_PX)
@@ -146,6 +146,17 @@ def backbone_option(default: str = DEFAULT_BACKBONE, help: str = "Backbone netwo
 device_option = click.option(
     "--device", default="cpu", show_default=True, type=click.Choice(("auto", "cpu", "cuda", "mps")),
     help="Where the backbone runs: auto is CUDA where there is a GPU, else Apple's MPS, else the CPU.")
+
+runtime_option = click.option(
+    "--runtime", default=RUNTIMES[0], show_default=True, type=click.Choice(RUNTIMES),
+    help="What runs the backbone's forward pass: torch, or a graph exported from the same weights and run by "
+         "ONNX Runtime or OpenVINO (CPU; pip install .[fast]).")
+precision_option = click.option(
+    "--precision", default=PRECISIONS[0], show_default=True, type=click.Choice(PRECISIONS),
+    help="The forward pass's arithmetic: bf16 is several times faster on CPUs with bf16 units (Intel AMX, "
+         "AVX512-BF16), its maps within 0.9999 cosine of fp32's (torch or openvino).")
+#: ``--device``, ``--runtime`` and ``--precision``: where and how the backbone runs.
+backbone_run_options = _stack(device_option, runtime_option, precision_option)
 
 weights_option = click.option(
     "--weights", default="auto", show_default=True, metavar="[" + "|".join(WEIGHTS) + "|PATH]",

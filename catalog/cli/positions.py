@@ -21,7 +21,7 @@ from .options import (
     WINDOW_PX,
     FiniteFloat,
     backbone_option,
-    device_option,
+    backbone_run_options,
     existing_file,
     logger,
     out_dir_option,
@@ -66,11 +66,11 @@ classifier_option = click.option("--model", "model_path", type=click.Path(dir_ok
 @click.option("--district", default=None, help="District name [default: the map's folder or file name].")
 @backbone_option()
 @weights_option
-@device_option
+@backbone_run_options
 @overwrite_option
 @quiet_option
 def index_cmd(map_path, output, window, stride, tap, mode, descriptor, dims, faiss_index, district, backbone, weights,
-              device, overwrite, quiet):
+              device, runtime, precision, overwrite, quiet):
     """Build a feature store of every window of a district MAP (GeoTIFF)."""
     from geotiles.files import check_not_input, check_output_path
     from localize.backbones import load_backbone
@@ -78,7 +78,7 @@ def index_cmd(map_path, output, window, stride, tap, mode, descriptor, dims, fai
 
     check_output_path(output, overwrite)
     check_not_input(output, [map_path])
-    b = load_backbone(backbone, weights, device)
+    b = load_backbone(backbone, weights, device, runtime, precision)
     options = StoreOptions(tap=tap or b.spec.store_tap, window_px=window, stride_px=stride, mode=mode,
                            descriptor=descriptor, dims=dims, faiss_index=faiss_index)
     s = build_store(map_path, output, b, options, district=district, overwrite=overwrite,
@@ -117,12 +117,12 @@ heading_tolerance_option = click.option(
 @click.option("--footprint", is_flag=True, help="Add the predicted ground polygon.")
 @backbone_option()
 @weights_option
-@device_option
+@backbone_run_options
 @output_option
 @overwrite_option
 def locate_cmd(stores, model_path, images, camera_table, gsd_m, altitude, fov, heading, heading_tolerance_deg,
-               scale_tolerance, no_metadata, top_k, refine, fine_scale, footprint, backbone, weights, device, output,
-               overwrite):
+               scale_tolerance, no_metadata, top_k, refine, fine_scale, footprint, backbone, weights, device, runtime,
+               precision, output, overwrite):
     """Localize IMAGES (GeoTIFF, PNG, JPEG) and write their positions as RFC 7946 GeoJSON.
 
     What is known of each image comes from its own metadata (EXIF focal length; DJI XMP yaw and
@@ -151,7 +151,7 @@ def locate_cmd(stores, model_path, images, camera_table, gsd_m, altitude, fov, h
     check_not_input(output, [*todo, *stores, model_path, camera_table])
     flags = CameraReading(heading_deg=heading, altitude_m=altitude, fov_deg=fov, gsd_m=gsd_m).check("options")
     opened = [FeatureStore(s) for s in stores]
-    b = load_backbone(backbone, weights, device)
+    b = load_backbone(backbone, weights, device, runtime, precision)
     clf = DistrictClassifier.load(model_path) if model_path else None
     feats, failed = [], []
     tol = heading_tolerance_deg or 0.0
@@ -215,10 +215,11 @@ def locate_cmd(stores, model_path, images, camera_table, gsd_m, altitude, fov, h
 @overwrite_option
 @backbone_option()
 @weights_option
-@device_option
+@backbone_run_options
 @quiet_option
 def evaluate_retrieval_cmd(stores, query_maps, per_district, top_k, refine, fine_scale, model_path, seed, rotate,
-                           heading_tolerance_deg, scale_error, out_dir, overwrite, backbone, weights, device, quiet):
+                           heading_tolerance_deg, scale_error, out_dir, overwrite, backbone, weights, device, runtime,
+                           precision, quiet):
     """Errors in metres of random query-provider windows against the stores (Tables 3 and 4).
 
     Writes retrieval.json (figures, per-query records, precision and recall by confidence),
@@ -233,7 +234,7 @@ def evaluate_retrieval_cmd(stores, query_maps, per_district, top_k, refine, fine
     if len(stores) != len(query_maps):
         raise click.UsageError(f"{len(stores)} --store for {len(query_maps)} --query-map: give them in pairs")
     check_output_dir(out_dir, overwrite)
-    b = load_backbone(backbone, weights, device)
+    b = load_backbone(backbone, weights, device, runtime, precision)
     clf = DistrictClassifier.load(model_path) if model_path else None
     if heading_tolerance_deg is not None and rotate != "tolerance":
         raise click.UsageError(f"--heading-tolerance goes with --rotate tolerance (with --rotate {rotate} the "
