@@ -3,6 +3,9 @@
 :class:`DistrictSearch` holds a query image, the poses to try (:mod:`localize.views`) and a
 store, and runs the search in public steps, each a method:
 
+0. :meth:`~DistrictSearch.prune`: with many poses (the whole circle), the query's orientation
+   field is correlated over the map at every pose first (no network), and only the poses whose
+   correlation peaks highest, and those next to them, go on to the network.
 1. :meth:`~DistrictSearch.features`: one forward pass per pose gives the retrieval descriptor
    (the store's tap) and the refinement cells (the backbone's ``refine`` role).
 2. :meth:`~DistrictSearch.candidates`: the poses' best windows, thinned to distinct places
@@ -47,6 +50,12 @@ MARGIN_SCALE = 0.02
 QUADRANT_SEARCH_PX = 24.0
 #: The most a quadrant fit may miss its quadrants by (map px, RMS) for its turn to count.
 TURN_FIT_PX = 3.0
+#: A search of at least this many poses ranks them first by the structure correlation (cheap: no
+#: network) and runs the network only for the :data:`PRUNE_KEEP` best and the poses next to them
+#: (the margin: on NAIP the true heading is the best-ranked one for 75% of queries, among the best
+#: 3 for 92.5%, the best 12 for all; keeping 3 lost 2.5 points within 100 m, keeping 6 none).
+PRUNE_MIN_POSES = 12
+PRUNE_KEEP = 6
 #: Forward passes at once (bounds memory when many poses are tried).
 BATCH = 8
 #: The fine stage's scale (times the store's network scale) when several poses are searched: a
@@ -79,6 +88,10 @@ class SearchOptions:
         [default: 1 for one pose, :data:`WIDE_FINE_SCALE` when several poses are searched].
     score_weight, structure_weight:
         Weights of the retrieval cosine and of the structure correlation in a candidate's support.
+    prune_keep:
+        With ``refine`` on a store with an orientation field and at least :data:`PRUNE_MIN_POSES`
+        poses: the network runs only for the ``prune_keep`` poses whose structure correlation peaks
+        highest and the poses next to them (None: every pose).
     """
 
     top_k: int = 10
@@ -90,6 +103,7 @@ class SearchOptions:
     fine_scale: float | None = None
     score_weight: float = SCORE_WEIGHT
     structure_weight: float = STRUCTURE_WEIGHT
+    prune_keep: int | None = PRUNE_KEEP
 
     def __post_init__(self) -> None:
         if self.top_k < 1:
@@ -188,6 +202,7 @@ class DistrictSearch:
             to_network(image, gsd_m * poses[0].scale, store, poses[0].heading_deg)
         self.poses, self.probability = fitting, probability
         self._structure: list[np.ndarray] = []  # structure correlation per pose, when the store has a field
+        self.pruned = (len(fitting), len(fitting))  # poses given the network, of those tried
         self._kernels: dict[int, dict] = {}  # per pose: its query cells' transforms (see refine.correlate)
         stride = store.meta.stride_px
         self.search_px = options.search_px if options.search_px is not None else 2 * stride
@@ -223,8 +238,25 @@ class DistrictSearch:
         """Each pose's refinement cells, encoded as the store's (dims, h, w)."""
         return [self.store.refine_codec.encode(f) for f in feats[self.refine_tap]]
 
+    def prune(self) -> tuple[int, int]:
+        """Keep only the poses worth a forward pass (see :class:`SearchOptions`' ``prune_keep``), ranked
+        by the best structure correlation each reaches anywhere on the map; returns (kept, tried).
+        Nothing is pruned without refinement, an orientation field, or enough poses."""
+        tried, o, sm = len(self.poses), self.options, self.store.structure
+        if not o.refine or sm is None or o.prune_keep is None or tried < PRUNE_MIN_POSES:
+            return tried, tried
+        scores = [sm.scores(query_template(v)) for v in self.views(self.poses, CELLS_PER_WINDOW)]
+        best = np.array([float(np.max(s)) if s.size else -np.inf for s in scores])
+        order = [int(k) for k in np.argsort(-best)]
+        keep = sorted({n for k in order[:o.prune_keep] for n in self._near_poses(k)})
+        self.poses, self._structure = [self.poses[k] for k in keep], [scores[k] for k in keep]
+        self.pruned = (len(keep), tried)
+        return self.pruned
+
     def run(self) -> list[Candidate]:
-        """Every step: the candidates, refined (with ``refine``), the best one's residuals and fine stage."""
+        """Every step: the poses pruned, the candidates, refined (with ``refine``), the best one's
+        residuals and fine stage."""
+        self.prune()
         feats = self.features(self.views(self.poses), self.taps)
         cands = self.candidates(feats)
         if self.options.refine:
@@ -356,7 +388,8 @@ class DistrictSearch:
         scored by the query's descriptor (at its pose) against the nearest store window. Every
         candidate's structure correlation is recorded."""
         st, sm = self.store, self.store.structure
-        self._structure = [sm.scores(query_template(v)) for v in self.views(self.poses, CELLS_PER_WINDOW)]
+        if not self._structure:  # else the pruning computed them
+            self._structure = [sm.scores(query_template(v)) for v in self.views(self.poses, CELLS_PER_WINDOW)]
         pool = sorted(((pk.score, v, pk) for v, s in enumerate(self._structure)
                        for pk in sm.peaks(s, self.options.top_k, self.nms_px)), key=lambda t: -t[0])
         added: list[Candidate] = []

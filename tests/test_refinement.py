@@ -240,3 +240,20 @@ def test_cli_evaluate_retrieval_turned_queries(store300, heliopolis, tmp_path, r
     rows = res["all"]["by_confidence"]
     assert rows[0]["threshold"] == 0 and rows[0]["kept"] == 1 and rows[0]["precision"] == 1.0
     assert (ev / "retrieval.png").stat().st_size > 1000 and "precision" in (ev / "retrieval.md").read_text()
+
+
+def test_pose_pruning_keeps_the_true_heading_for_the_network(store300, heliopolis, vgg):
+    protocol = Protocol(rotate="unknown")
+    with FeatureStore(store300) as st, Locator([st], vgg, refine=True) as loc, \
+            Locator([st], vgg, refine=True, prune_keep=None) as every:
+        for pq in query_windows(heliopolis["query"], 300, 3, seed=5, protocol=protocol):
+            poses = search_poses(None)
+            s = loc.search(st, pq.image.rgb, pq.told_gsd_m, poses)
+            kept, tried = s.prune()
+            assert tried == 36 and kept < 24 and len(s.poses) == kept and len(s._structure) == kept
+            off = min(abs((p.heading_deg - pq.true_heading_deg + 180) % 360 - 180) for p in s.poses)
+            assert off <= 5.0  # the pose nearest the true heading (10 degree steps) is among those kept
+            # no orientation field to rank by (refinement off), or pruning off: every pose goes on
+            assert every.search(st, pq.image.rgb, pq.told_gsd_m, poses).prune() == (36, 36)
+    with FeatureStore(store300) as st, Locator([st], vgg) as plain:
+        assert plain.search(st, pq.image.rgb, pq.told_gsd_m, search_poses(None)).prune() == (36, 36)
