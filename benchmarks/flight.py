@@ -21,6 +21,11 @@ after it, fixes or positions more than 50 m off, the 95 % radius's coverage, the
 frames from convergence on with a position, seconds per frame by mode) and the same pooled
 over all flights; writes one picture of every flight's error over time beside the tracks.
 
+``--runtime``/``--precision`` choose how the backbone runs (``dus track --runtime``);
+``--compare RUNTIME:PRECISION`` also tracks every flight that way, side by side in the same
+process (rows tagged by ``backbone_run``), e.g. ``--runtime openvino --precision bf16 --compare
+torch:fp32`` for the fast runtime beside the baseline.
+
 Run: .venv/bin/python benchmarks/flight.py --data naip --path random --seeds 0-4 [--frames 100]
 """
 
@@ -163,6 +168,10 @@ def main() -> None:
                     "[default: the index stage's; joplin always has them].")
     ap.add_argument("--min-confidence", type=float, default=None,
                     help="dus track --min-confidence [default: TrackOptions'].")
+    ap.add_argument("--runtime", default="torch", choices=["torch", "onnxruntime", "openvino"])
+    ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16"])
+    ap.add_argument("--compare", default=None, metavar="RUNTIME:PRECISION",
+                    help="Also track every flight with the backbone run this way, side by side.")
     ap.add_argument("--shared", type=Path, default=Path(__file__).resolve().parents[1].parent / "shared" / "data")
     ap.add_argument("--workdir", type=Path, default=None, help="Keep catalogs and flights here between runs.")
     args = ap.parse_args()
@@ -205,7 +214,11 @@ def main() -> None:
         line = diagonal(root)
     build_s = time.perf_counter() - t0
     cat = DistrictCatalog.open(root)
-    backbone = load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"])
+    runs = {f"{args.runtime}:{args.precision}": (args.runtime, args.precision)}
+    if args.compare:
+        runs[args.compare] = tuple(args.compare.split(":"))
+    backbones = {k: load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"], runtime=rt, precision=pr)
+                 for k, (rt, pr) in runs.items()}
     model = classifier_path(cat)
     clf = DistrictClassifier.load(model) if model else None
     options = TrackOptions() if args.min_confidence is None else TrackOptions(min_confidence=args.min_confidence)
@@ -223,16 +236,19 @@ def main() -> None:
             for m in maps.values():
                 m.close()
         flight = read_flight(flight_dir)
-        with FlightLocators(windows, backbone, clf, refine=True, fine=True) as locators:  # as dus track --refine
-            t0 = time.perf_counter()
-            frames = track_flight(flight, locators, options)
-            track_s = time.perf_counter() - t0
-        s = summarize(frames)
-        write_track(frames, s, work / f"track-{flight_dir.name}.geojson", reference_maps(cat))
-        rows.append(row(seed, fs, s, track_s))
-        all_frames.append(frames)
-        names.append(f"seed {seed}" if seed is not None else "diagonal")
-        print(json.dumps(rows[-1]), flush=True)
+        for k, backbone in backbones.items():
+            with FlightLocators(windows, backbone, clf, refine=True, fine=True) as locators:  # as dus track --refine
+                t0 = time.perf_counter()
+                frames = track_flight(flight, locators, options)
+                track_s = time.perf_counter() - t0
+            s = summarize(frames)
+            rows.append({**row(seed, fs, s, track_s), "backbone_run": k})
+            print(json.dumps(rows[-1]), flush=True)
+            if k != next(iter(backbones)):
+                continue  # the picture and the written track are the first run's
+            write_track(frames, s, work / f"track-{flight_dir.name}.geojson", reference_maps(cat))
+            all_frames.append(frames)
+            names.append(f"seed {seed}" if seed is not None else "diagonal")
     pic = work / f"flights-{args.data}-{args.path}.png"
     title = f"{args.data}, {args.path} paths, {args.frames} frames at {altitude:.0f} m / {fov:.0f} deg, 1 Hz"
     picture(all_frames, names, pic, title)

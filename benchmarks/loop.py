@@ -123,6 +123,8 @@ def main() -> None:
     ap.add_argument("--compare-png", action="store_true", help="Also track each flight from its PNG folder.")
     ap.add_argument("--size", type=int, default=1024, help="Synthetic district edge, px.")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--runtime", default="torch", help="dus track --runtime: torch, onnxruntime, openvino.")
+    ap.add_argument("--precision", default="fp32", help="dus track --precision: fp32, bf16.")
     ap.add_argument("--shared", type=Path, default=Path(__file__).resolve().parents[1].parent / "shared" / "data")
     ap.add_argument("--workdir", type=Path, default=None)
     args = ap.parse_args()
@@ -167,7 +169,8 @@ def main() -> None:
                 write_video(flight, video)
             rx = Receiver()
             cmd = [*DUS, "track", str(video), "-c", str(root), "--refine", "--mavlink", f"udpout:127.0.0.1:{rx.port}",
-                   "--rate-hz", str(args.rate_hz), "--device", args.device, "-o", str(work / f"track-{name}.geojson"),
+                   "--rate-hz", str(args.rate_hz), "--device", args.device, "--runtime", args.runtime,
+                   "--precision", args.precision, "-o", str(work / f"track-{name}.geojson"),
                    "--overwrite", "-q", "--log", str(work / f"sent-{name}.csv")]
             if args.realtime:
                 cmd.append("--realtime")

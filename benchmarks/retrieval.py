@@ -9,7 +9,19 @@
 - peak RSS. ``--full`` instead indexes all seven districts at the paper's Table 1 sizes
   and reports the peak RSS of the whole run.
 
+``--speed`` instead times every search case (north-up; heading within +-15 degrees; GSD off by
+10%; heading unknown) by several methods side by side on the same queries, in turns, in one
+process: ``--methods`` (default: ``baseline`` = torch fp32 with every pose given the network,
+the search before issue 27; ``fast`` = OpenVINO bf16 with the poses pruned by the structure
+correlation), on ``--data`` (``naip``: the 2010 map as reference, 2020 as query, 500 m windows;
+``joplin``: pre-tornado reference, post-tornado query on its grid, 100 m windows; ``synthetic``:
+heliopolis at ``--size``), ``--queries`` per seed of ``--seeds`` (the baseline on
+``--baseline-seeds`` only, it is slow). Each method's row: seconds per query (mean, median),
+errors (median, p90, recall within 10/25/100 m), poses given the network, and seconds per query
+by stage (pose ranking, network, retrieval, refinement, fine stage).
+
 Run: .venv/bin/python benchmarks/retrieval.py [--size 2048] [--full]
+     .venv/bin/python benchmarks/retrieval.py --speed --data naip --seeds 0-2 [--cases none,unknown]
 """
 
 from __future__ import annotations
@@ -116,6 +128,172 @@ def side_by_side(b, store_path: Path, ref_map: Path, query_map: Path, n: int, se
     return out
 
 
+#: --speed's cases: (evaluate-retrieval's --rotate, --scale-error).
+SPEED_CASES = {"none": ("none", 0.0), "tolerance": ("tolerance", 0.0), "scale": ("none", 0.1),
+               "unknown": ("unknown", 0.0)}
+#: --speed's methods: name -> (runtime, precision, pose pruning).
+SPEED_METHODS = {"baseline": ("torch", "fp32", False), "fast": ("openvino", "bf16", True),
+                 "torch-bf16": ("torch", "bf16", True), "openvino-fp32": ("openvino", "fp32", True),
+                 "fast-all-poses": ("openvino", "bf16", False)}
+
+
+class StageClock:
+    """Exclusive seconds per stage: each wrapped function's time less that of wrapped calls inside it."""
+
+    STAGES = {"network": ("localize.backbones", "Backbone", "multi_features"),
+              "pose ranking": ("localize.search", "DistrictSearch", "prune"),
+              "retrieval": ("localize.search", "DistrictSearch", "candidates"),
+              "refinement": ("localize.search", "DistrictSearch", "refine"),
+              "residuals": ("localize.search", "DistrictSearch", "residuals"),
+              "fine stage": ("localize.search", "DistrictSearch", "fine")}
+
+    def __init__(self) -> None:
+        import importlib
+
+        self.seconds: dict[str, float] = {k: 0.0 for k in self.STAGES}
+        self._stack: list[float] = []
+        for stage, (mod, cls, name) in self.STAGES.items():
+            owner = getattr(importlib.import_module(mod), cls)
+            setattr(owner, name, self._wrap(stage, getattr(owner, name)))
+
+    def _wrap(self, stage: str, f):
+        def timed(*a, **k):
+            self._stack.append(0.0)
+            t = time.perf_counter()
+            try:
+                return f(*a, **k)
+            finally:
+                total = time.perf_counter() - t
+                inner = self._stack.pop()
+                self.seconds[stage] += total - inner
+                if self._stack:
+                    self._stack[-1] += total
+        return timed
+
+    def take(self) -> dict[str, float]:
+        out, self.seconds = self.seconds, {k: 0.0 for k in self.STAGES}
+        return out
+
+
+def on_grid(src_path: Path, grid_path: Path, out: Path) -> None:
+    """``src_path`` warped (bilinear) onto ``grid_path``'s grid, masked where it has no pixels."""
+    import rasterio
+    from rasterio.warp import Resampling, reproject
+
+    with rasterio.open(src_path) as src, rasterio.open(grid_path) as g:
+        rgb = np.zeros((3, g.height, g.width), np.uint8)
+        cover = np.zeros((g.height, g.width), np.uint8)
+        kw = dict(src_transform=src.transform, src_crs=src.crs, dst_transform=g.transform, dst_crs=g.crs)
+        reproject(src.read((1, 2, 3)), rgb, resampling=Resampling.bilinear, **kw)
+        reproject(np.full((src.height, src.width), 255, np.uint8), cover, resampling=Resampling.nearest,
+                  dst_nodata=0, **kw)
+        profile = {**g.profile, "count": 3, "dtype": "uint8", "nodata": None}
+    with rasterio.open(out, "w", **profile) as dst:
+        dst.write(rgb)
+        dst.write_mask(cover)
+
+
+def speed_data(name: str, tmp: Path, b, size: int) -> tuple[Path, Path]:
+    """(store, query map) of ``--speed``'s data ``name``, built in ``tmp``."""
+    from localize.featurestore import StoreOptions, build_store
+
+    shared = Path(__file__).resolve().parents[2] / "shared" / "data"
+    if name == "naip":
+        ref, qry = shared / "naip" / "m_4709963_se_14_1_20100629.tif", shared / "naip" / "m_4709963_se_14_1_20200831.tif"
+        opts = StoreOptions(window_px=100, stride_px=7)
+    elif name == "joplin":
+        ref, qry = shared / "joplin" / "joplin_pre_tile_337-9136.tif", tmp / "joplin-post-on-pre.tif"
+        if not qry.is_file():
+            on_grid(shared / "joplin" / "joplin_post_tile_31500-5137.tif", ref, qry)
+        opts = StoreOptions(window_px=167, stride_px=8)  # 100 m windows at 0.6 m/px
+    else:
+        maps = district_maps(tmp, size, ["heliopolis"])["heliopolis"]
+        ref, qry, opts = maps["reference"], maps["query"], StoreOptions()
+    store = tmp / f"speed-{name}.h5"
+    if not store.is_file():
+        build_store(ref, store, b, opts, district=name)
+    return store, qry
+
+
+def speed(a, tmp: Path) -> dict:
+    """``--speed``: see the module's docstring."""
+    import dataclasses
+
+    from geotiles.geodesy import geodesic_m
+    from localize.backbones import load_backbone
+    from localize.evaluation import Protocol, query_windows
+    from localize.featurestore import FeatureStore
+    from localize.locate import Locator
+
+    clock = StageClock()
+    methods = {m: SPEED_METHODS[m] for m in a.methods.split(",")}
+    backbones = {(rt, pr): load_backbone("vgg16", runtime=rt, precision=pr) for rt, pr, _ in methods.values()}
+    out: dict = {"methods": {m: dict(zip(("runtime", "precision", "prune"), v)) for m, v in methods.items()},
+                 "queries_per_seed": a.queries, "seeds": a.seeds, "baseline_seeds": a.baseline_seeds,
+                 "cpu_threads": torch.get_num_threads(), "data": {}}
+    for data in a.data.split(","):
+        store_path, qmap = speed_data(data, tmp, backbones[("torch", "fp32")] if ("torch", "fp32") in backbones
+                                      else load_backbone("vgg16"), a.size)
+        res: dict = {"store": str(store_path.name), "query_map": str(qmap.name), "cases": {}}
+        with FeatureStore(store_path) as st:
+            locs = {}
+            for m, (rt, pr, prune) in methods.items():
+                loc = Locator([st], backbones[(rt, pr)], refine=True)
+                if not prune:
+                    loc.options = dataclasses.replace(loc.options, prune_keep=None)
+                locs[m] = loc
+            for case in a.cases.split(","):
+                rotate, scale_error = SPEED_CASES[case]
+                rec = {m: {"seconds": [], "errors": [], "poses": [], "stages": []} for m in methods}
+                for seed in a.seeds:
+                    qs = list(query_windows(qmap, st.grid.window_px, a.queries, seed,
+                                            protocol=Protocol(rotate=rotate, scale_error=scale_error)))
+                    for m, loc in locs.items():  # warm up: graphs exported and compiled, maps read
+                        loc.locate(qs[0].image.rgb, qs[0].told_gsd_m, qs[0].told_heading_deg,
+                                   heading_tolerance_deg=qs[0].heading_tolerance_deg,
+                                   scale_tolerance=qs[0].scale_tolerance)
+                    clock.take()
+                    for pq in qs:
+                        tlon, tlat = pq.image.centre_lonlat()
+                        for m, loc in locs.items():
+                            if m == "baseline" and seed not in a.baseline_seeds:
+                                continue
+                            searches = []
+                            real = loc.search
+                            loc.search = lambda *x, _r=real, **k: searches.append(_r(*x, **k)) or searches[-1]
+                            t = time.perf_counter()
+                            c = loc.locate(pq.image.rgb, pq.told_gsd_m, pq.told_heading_deg,
+                                           heading_tolerance_deg=pq.heading_tolerance_deg,
+                                           scale_tolerance=pq.scale_tolerance)[0]
+                            rec[m]["seconds"].append(time.perf_counter() - t)
+                            del loc.search
+                            rec[m]["stages"].append(clock.take())
+                            rec[m]["poses"].append(sum(s.pruned[0] for s in searches))
+                            rec[m]["errors"].append(float(geodesic_m(tlon, tlat, c.lon, c.lat)))
+                res["cases"][case] = {m: speed_row(r) for m, r in rec.items() if r["seconds"]}
+                print(json.dumps({"data": data, "case": case, **res["cases"][case]}), flush=True)
+            for loc in locs.values():
+                loc.close()
+        out["data"][data] = res
+    return out
+
+
+def speed_row(r: dict) -> dict:
+    e, s = np.array(r["errors"]), np.array(r["seconds"])
+    return {"queries": len(e), "seconds_mean": round(float(s.mean()), 3), "seconds_median": round(float(np.median(s)), 3),
+            "median_m": round(float(np.median(e)), 2), "p90_m": round(float(np.percentile(e, 90)), 1),
+            **{f"recall_{k}m": round(float(np.mean(e <= k)), 3) for k in (10, 25, 100)},
+            "network_poses_mean": round(float(np.mean(r["poses"])), 1),
+            "stage_seconds": {k: round(float(np.mean([x[k] for x in r["stages"]])), 3) for k in StageClock.STAGES}}
+
+
+def seeds_arg(text: str) -> list[int]:
+    if "-" in text:
+        lo, hi = text.split("-")
+        return list(range(int(lo), int(hi) + 1))
+    return [int(v) for v in text.split(",")]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=2048, help="District edge, px.")
@@ -123,10 +301,21 @@ def main() -> None:
     ap.add_argument("--small", type=int, default=1024, help="District edge (px) of the whole per-patch store.")
     ap.add_argument("--queries", type=int, default=20)
     ap.add_argument("--full", action="store_true", help="Index all seven districts at Table 1 sizes.")
-    ap.add_argument("--workdir", default=None, help="With --full: keep (and reuse) the rendered maps here.")
+    ap.add_argument("--workdir", default=None, help="With --full or --speed: keep (and reuse) the rendered maps and stores here.")
     ap.add_argument("--refinement-only", action="store_true",
                     help="Only the refinement side by side with the previous method.")
+    ap.add_argument("--speed", action="store_true", help="Every search case by several methods, side by side.")
+    ap.add_argument("--data", default="naip", help="--speed: naip, joplin, synthetic (comma-separated).")
+    ap.add_argument("--cases", default=",".join(SPEED_CASES), help="--speed: " + ", ".join(SPEED_CASES) + ".")
+    ap.add_argument("--methods", default="baseline,fast", help="--speed: " + ", ".join(SPEED_METHODS) + ".")
+    ap.add_argument("--seeds", type=seeds_arg, default=[0, 1, 2], help="--speed: query seeds, 0-2 or 0,2.")
+    ap.add_argument("--baseline-seeds", type=seeds_arg, default=[0], help="--speed: seeds the baseline runs.")
     a = ap.parse_args()
+    if a.speed:
+        work = Path(a.workdir) if a.workdir else Path(tempfile.mkdtemp(prefix="dus-speed-"))
+        work.mkdir(parents=True, exist_ok=True)
+        print(json.dumps(speed(a, work), indent=2))
+        return
 
     from localize.backbones import load_backbone
     from localize.evaluation import evaluate_retrieval
