@@ -139,10 +139,11 @@ def zoom_for_gsd(lat: float, gsd_m: float, tile_size: int = 256) -> int:
 
 
 def tile_range(bbox: LngLatBbox, zoom: int) -> TileRange:
-    """The tiles at ``zoom`` that cover ``bbox`` (an edge on a tile boundary takes no extra tile)."""
+    """The tiles at ``zoom`` that cover ``bbox`` (an edge on a tile boundary, or within mercantile's
+    1e-11 degrees of one, takes no extra tile: the same tiles as ``mercantile.tiles``)."""
     zoom = validate_zoom(zoom)
-    left, bottom = mercantile.xy(bbox.west, bbox.south)
-    right, top = mercantile.xy(bbox.east, bbox.north)
+    left, bottom = mercantile.xy(bbox.west, bbox.south + mercantile.LL_EPSILON)
+    right, top = mercantile.xy(bbox.east - mercantile.LL_EPSILON, bbox.north)
     span = tile_span(zoom)
     n = 1 << zoom
 
