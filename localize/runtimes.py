@@ -2,7 +2,7 @@
 
 A :class:`Runtime` takes the preprocessed input (N, 3, H, W) float32 and the indices of the
 builder's layers to return (:class:`localize.registry.Tap`), and gives back those layers'
-outputs, float32, on the CPU. ``torch`` runs the module itself (on any device); ``onnxruntime``
+outputs, float32 (:class:`localize.backbones.Backbone` brings them to the CPU). ``torch`` runs the module itself (on any device); ``onnxruntime``
 and ``openvino`` (optional extras, CPU only) run a graph exported once from the same module,
 with its own weights, and cached by the weights' digest and the layers it stops at
 (``$DUS_CACHE_DIR/graphs``): each graph file is checked against the sha256 recorded beside it
@@ -12,8 +12,8 @@ and exported again when it does not match.
 autocast, OpenVINO's inference precision hint): several times faster on CPUs with bf16
 matrix units (Intel AMX, AVX512-BF16), no faster elsewhere. Its maps agree with fp32's to a
 cosine above 0.9999 per window on the NAIP map (0.9999 per cell on average, 0.998 at worst;
-``tests/test_runtimes.py``); it is only ever used when asked for. OpenVINO's own default on such CPUs is bf16: fp32 is asked for here
-explicitly unless bf16 is chosen.
+``tests/test_runtimes.py``); it is only ever used when asked for. OpenVINO's own default on
+such CPUs is bf16: fp32 is asked for here explicitly unless bf16 is chosen.
 """
 
 from __future__ import annotations
