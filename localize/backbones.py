@@ -293,6 +293,8 @@ class Backbone:
     def __post_init__(self) -> None:
         if self.runtime is None:
             self.runtime = TorchRuntime(self.module, self.device)
+        elif self.runtime.module is not self.module:  # as after dataclasses.replace(module=...)
+            raise ValueError("a backbone's runtime must run its own module: pass runtime=None with a new module")
 
     @property
     def name(self) -> str:

@@ -255,7 +255,8 @@ def with_tuned(backbone: Backbone, tuned: dict[str, torch.Tensor]) -> Backbone:
     module.load_state_dict(tuned, strict=False)
     module.eval()
     tag = f"{backbone.weights}+tuned:{tensor_digest(tuned)[:12]}"
-    return dataclasses.replace(backbone, weights=tag, module=module)
+    # a new runtime for the new module (torch fp32: the tuned classifier's own backbone)
+    return dataclasses.replace(backbone, weights=tag, module=module, runtime=None)
 
 
 #: Where VGG16's last conv block starts (features index) for fine-tuning: block5_conv1 after block4_pool.

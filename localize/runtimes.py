@@ -41,6 +41,7 @@ class Runtime:
     """Runs a backbone's layers; see the module's docstring."""
 
     name = "torch"
+    module: nn.Module  # the module it runs (or exported its graphs from)
 
     def __init__(self, precision: str = "fp32") -> None:
         if precision not in PRECISIONS:

@@ -142,6 +142,8 @@ def test_fine_tune_last_block(city, tmp_path):
     with h5py.File(tr.path) as h5:
         x = torch.from_numpy(h5["patches"][:2].transpose(0, 3, 1, 2).copy())
     assert np.allclose(again.predict_images(x, b), clf.predict_images(x, b), atol=1e-5)
+    # the tuned backbone's maps come from its tuned tensors, not from the base module's runtime
+    assert not torch.allclose(b.features(x, "block5_pool"), vgg.features(x, "block5_pool"))
     assert VGG16_LAST_BLOCK == 24
     with pytest.raises(ModelError, match="VGG16"):
         train_classifier(load_backbone("efficientnet-lite0"), tr.path, views=0, epochs=5, fine_tune=True)
