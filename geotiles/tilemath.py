@@ -139,26 +139,19 @@ def zoom_for_gsd(lat: float, gsd_m: float, tile_size: int = 256) -> int:
 
 
 def tile_range(bbox: LngLatBbox, zoom: int) -> TileRange:
-    """The tiles at ``zoom`` that cover ``bbox`` (an edge on a tile boundary, or within mercantile's
-    1e-11 degrees of one, takes no extra tile: the same tiles as ``mercantile.tiles``)."""
+    """The tiles at ``zoom`` that cover ``bbox``: the same tiles as ``mercantile.tiles`` (an edge on
+    a tile boundary, or within its tolerances of one, takes no extra tile)."""
     zoom = validate_zoom(zoom)
-    left, bottom = mercantile.xy(bbox.west, bbox.south + mercantile.LL_EPSILON)
-    right, top = mercantile.xy(bbox.east - mercantile.LL_EPSILON, bbox.north)
-    span = tile_span(zoom)
+    # mercantile's own rule: the upper-left corner's tile and the tile of the lower-right corner
+    # moved LL_EPSILON (1e-11 degrees) inside, each point within 1e-14 (in tile units) of a
+    # tile's right or lower side counted in the next tile, latitudes clamped as it clamps them
+    limit = 85.051129
+    ul = mercantile.tile(max(bbox.west, -180.0), min(bbox.north, limit), zoom)
+    lr = mercantile.tile(min(bbox.east, 180.0) - mercantile.LL_EPSILON,
+                         max(bbox.south, -limit) + mercantile.LL_EPSILON, zoom)
     n = 1 << zoom
-
-    def col(x: float) -> float:
-        return (x + ORIGIN_SHIFT) / span
-
-    def row(y: float) -> float:
-        return (ORIGIN_SHIFT - y) / span
-
-    xmin = int(math.floor(col(left)))
-    xmax = int(math.ceil(col(right))) - 1
-    ymin = int(math.floor(row(top)))
-    ymax = int(math.ceil(row(bottom))) - 1
     clamp = lambda v: min(max(v, 0), n - 1)  # noqa: E731
-    return TileRange(zoom, clamp(xmin), clamp(ymin), clamp(max(xmax, xmin)), clamp(max(ymax, ymin)))
+    return TileRange(zoom, clamp(ul.x), clamp(ul.y), clamp(max(lr.x, ul.x)), clamp(max(lr.y, ul.y)))
 
 
 def mosaic_transform(tiles: TileRange, tile_size: int = 256) -> Affine:
