@@ -287,14 +287,11 @@ def speed_row(r: dict) -> dict:
             "stage_seconds": {k: round(float(np.mean([x[k] for x in r["stages"]])), 3) for k in StageClock.STAGES}}
 
 
-def seeds_arg(text: str) -> list[int]:
-    if "-" in text:
-        lo, hi = text.split("-")
-        return list(range(int(lo), int(hi) + 1))
-    return [int(v) for v in text.split(",")]
-
-
 def main() -> None:
+    from flight import (
+        seeds_arg,  # benchmarks/flight.py's (this script's folder is on sys.path)
+    )
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=2048, help="District edge, px.")
     ap.add_argument("--patch-sample", type=int, default=40, help="Windows timed in per-patch mode.")

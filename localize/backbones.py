@@ -378,4 +378,6 @@ def load_backbone(name: str = DEFAULT_BACKBONE, weights: str = "auto", device: s
     for p in module.parameters():
         p.requires_grad_(False)
     module = module.to(where)
-    return Backbone(spec, tag, prep, module, where, make_runtime(runtime, precision, module, where, name))
+    # the exported graphs' cache key: the backbone and its weights' digest (only hashed for them)
+    key = name if runtime == "torch" else f"{name}-{tensor_digest(module.state_dict())[:16]}"
+    return Backbone(spec, tag, prep, module, where, make_runtime(runtime, precision, module, where, key))

@@ -170,21 +170,13 @@ class ExportedRuntime(Runtime):
         return {i: torch.from_numpy(np.asarray(o, np.float32)) for i, o in zip(indices, out)}
 
 
-def weights_digest(module: nn.Module) -> str:
-    """sha256 of a module's tensors (the cache key of its exported graphs)."""
-    h = hashlib.sha256()
-    for k, v in sorted(module.state_dict().items()):
-        h.update(k.encode())
-        h.update(v.detach().cpu().float().contiguous().numpy().tobytes())
-    return h.hexdigest()
-
-
-def make_runtime(name: str, precision: str, module: nn.Module, device: torch.device, backbone: str) -> Runtime:
-    """The runtime ``name`` (one of :data:`RUNTIMES`) of ``module`` at ``precision``."""
+def make_runtime(name: str, precision: str, module: nn.Module, device: torch.device, tag: str) -> Runtime:
+    """The runtime ``name`` (one of :data:`RUNTIMES`) of ``module`` at ``precision``; ``tag`` names the
+    backbone and its weights (the exported graphs' cache key)."""
     if name not in RUNTIMES:
         raise RuntimeUnavailable(f"unknown runtime {name!r}: use one of {', '.join(RUNTIMES)}")
     if name == "torch":
         return TorchRuntime(module, device, precision)
     if device.type != "cpu":
         raise RuntimeUnavailable(f"the {name} runtime runs on the CPU here: use --runtime torch for --device {device}")
-    return ExportedRuntime(name, module, f"{backbone}-{weights_digest(module)[:16]}", precision)
+    return ExportedRuntime(name, module, tag, precision)

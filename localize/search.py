@@ -238,6 +238,11 @@ class DistrictSearch:
         """Each pose's refinement cells, encoded as the store's (dims, h, w)."""
         return [self.store.refine_codec.encode(f) for f in feats[self.refine_tap]]
 
+    def structure_scores(self) -> list[np.ndarray]:
+        """The query's orientation field correlated over the store's map at each pose (see
+        :meth:`localize.structure.StructureMap.scores`)."""
+        return [self.store.structure.scores(query_template(v)) for v in self.views(self.poses, CELLS_PER_WINDOW)]
+
     def prune(self) -> tuple[int, int]:
         """Keep only the poses worth a forward pass (see :class:`SearchOptions`' ``prune_keep``), ranked
         by the best structure correlation each reaches anywhere on the map; returns (kept, tried).
@@ -245,7 +250,7 @@ class DistrictSearch:
         tried, o, sm = len(self.poses), self.options, self.store.structure
         if not o.refine or sm is None or o.prune_keep is None or tried < PRUNE_MIN_POSES:
             return tried, tried
-        scores = [sm.scores(query_template(v)) for v in self.views(self.poses, CELLS_PER_WINDOW)]
+        scores = self.structure_scores()
         best = np.array([float(np.max(s)) if s.size else -np.inf for s in scores])
         order = [int(k) for k in np.argsort(-best)]
         keep = sorted({n for k in order[:o.prune_keep] for n in self._near_poses(k)})
@@ -389,7 +394,7 @@ class DistrictSearch:
         candidate's structure correlation is recorded."""
         st, sm = self.store, self.store.structure
         if not self._structure:  # else the pruning computed them
-            self._structure = [sm.scores(query_template(v)) for v in self.views(self.poses, CELLS_PER_WINDOW)]
+            self._structure = self.structure_scores()
         pool = sorted(((pk.score, v, pk) for v, s in enumerate(self._structure)
                        for pk in sm.peaks(s, self.options.top_k, self.nms_px)), key=lambda t: -t[0])
         added: list[Candidate] = []
