@@ -24,7 +24,7 @@ from geotiles.synthetic import DEMO_SIZE_PX, SyntheticCity
 from localize.registry import FAST_BACKBONE
 
 from .build import build
-from .demoreport import contact_sheet, markdown_report, thumbnail
+from .demoreport import contact_sheet, markdown_report, report_page, thumbnail
 from .errors import CatalogError
 from .presets import preset_districts
 from .store import DistrictCatalog
@@ -43,7 +43,7 @@ def sample_windows(path: Path, size: int, stride: int) -> list[np.ndarray]:
 #: Everything the demo writes in its folder; a rerun replaces these and touches nothing else.
 DEMO_OUTPUTS = ("catalog", "flight-catalog", "thumbnails", "flight", "districts.png", "confusion.png",
                 "positions.geojson", "retrieval.md", "report.json", "report.md", "track.geojson", "track.csv",
-                "track-errors.png", "track-map.png", "track-summary.json")
+                "track-errors.png", "track-map.png", "track-summary.json", "track-reliability.png", "index.html")
 #: The mark of a folder the demo made (JSON: the outputs it owns).
 DEMO_MARK = ".dus-demo.json"
 
@@ -87,10 +87,13 @@ def claim_demo_folder(out: Path) -> None:
 
 
 def run_demo(out: str | Path = "demo-out", *, size_px: int = DEMO_SIZE_PX, jobs: int = 2, quiet: bool = False,
-             backbone: str = FAST_BACKBONE, flight: bool = True, log: Callable[[str], None] = print) -> dict:
+             backbone: str = FAST_BACKBONE, flight: bool = True, runtime: str | None = None,
+             precision: str | None = None, log: Callable[[str], None] = print) -> dict:
     """Run the demo into ``out`` (see :func:`claim_demo_folder`; an earlier run's catalog is
     resumed, :func:`reuse_catalog`) and return the report; ``flight`` adds the flight stage
-    (:func:`flight_stage`)."""
+    (:func:`flight_stage`, its backbone run by ``runtime`` at ``precision``: by default the
+    fastest this machine has, :func:`localize.runtimes.fastest_cpu_runtime`). Writes
+    ``report.json``, ``report.md`` and ``index.html`` (:func:`~catalog.demoreport.report_page`)."""
     from localize.baselines import colour_histogram_baseline
 
     t0 = time.perf_counter()
@@ -142,11 +145,17 @@ def run_demo(out: str | Path = "demo-out", *, size_px: int = DEMO_SIZE_PX, jobs:
     report["stages"]["classifier"] = classifier_stage(cat, out, backbone, log)
     report["stages"]["retrieval"] = retrieval_stage(cat, out, log)
     if flight:
-        report["stages"]["flight"] = flight_stage(out, log=log)
+        if runtime is None:
+            from localize.runtimes import fastest_cpu_runtime
+
+            runtime, fast = fastest_cpu_runtime()
+            precision = precision or fast
+        report["stages"]["flight"] = flight_stage(out, runtime=runtime, precision=precision or "fp32", log=log)
     report["seconds"] = round(time.perf_counter() - t0, 1)
     atomic_write_text(out / "report.json", dumps_json(report, indent=2) + "\n")
-    atomic_write_text(out / "report.md", markdown_report(report))
-    log(f"report: {out / 'report.md'}  ({report['seconds']} s)")
+    atomic_write_text(out / "report.md", md := markdown_report(report))
+    report_page(out, md)
+    log(f"report: {out / 'report.md'}; the page, with its maps: {out / 'index.html'}  ({report['seconds']} s)")
     return report
 
 
@@ -193,10 +202,12 @@ FLIGHT_FRAMES, FLIGHT_SEED = 36, 0
 SINGLE_EVERY = 6
 
 
-def flight_stage(out: Path, *, single_every: int = SINGLE_EVERY, log: Callable[[str], None] = print) -> dict:
+def flight_stage(out: Path, *, single_every: int = SINGLE_EVERY, runtime: str = "torch", precision: str = "fp32",
+                 log: Callable[[str], None] = print) -> dict:
     """A short flight across a district boundary: ``dus fly`` over two districts of the adjoining
     city (its own catalog, built to the index stage), then ``dus track`` with every frame also
-    localized on its own (every sixth frame)."""
+    localized on its own (every sixth frame); the backbone run by ``runtime`` at ``precision``
+    (:func:`localize.backbones.load_backbone`)."""
     import math
 
     from localize.backbones import load_backbone
@@ -224,7 +235,7 @@ def flight_stage(out: Path, *, single_every: int = SINGLE_EVERY, log: Callable[[
     finally:
         for m in maps.values():
             m.close()
-    backbone = load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"])
+    backbone = load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"], runtime=runtime, precision=precision)
     with FlightLocators(store_windows(cat), backbone, refine=True) as locators:  # as dus track does
         opts = TrackOptions(single_frame=single_every > 0, single_every=max(1, single_every))
         frames = track_flight(read_flight(out / "flight"), locators, opts)
@@ -234,6 +245,7 @@ def flight_stage(out: Path, *, single_every: int = SINGLE_EVERY, log: Callable[[
     log(f"flight: {fs.frames} frames over {', '.join(fs.districts)}; district accuracy {s.district_accuracy:.1%}, "
         f"track median {e.get('median', float('nan')):.1f} m (single frames {one.get('median', float('nan')):.1f} m)")
     return {"frames": fs.frames, "length_m": round(fs.length_m), "speed_mps": round(plan.speed, 1),
+            "runtime": f"{runtime} {precision}",
             "districts": fs.districts, "altitude_m": plan.camera.altitude_m, "fov_deg": plan.camera.fov_deg,
             "seed": FLIGHT_SEED, "converged_at": s.converged_at, "fixes": s.fixes, "tracked": s.tracked,
             "district_accuracy": s.district_accuracy, "single_district_accuracy": s.single_district_accuracy,

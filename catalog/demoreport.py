@@ -90,3 +90,34 @@ def markdown_report(r: dict) -> str:
         lines.append(f"- stage `{name}`: {s}")
     lines += ["", f"Total: {r['seconds']} s.", ""]
     return "\n".join(lines)
+
+
+#: The report's sections followed by a map on the demo's page, and what the map shows.
+PAGE_MAPS = {"Where in the district?": ("positions.geojson", "catalog"),
+             "A flight across a district boundary": ("track.geojson", "flight-catalog")}
+
+
+def report_page(out: Path, report_md: str) -> Path:
+    """``index.html`` beside ``report.md``: the report as a page, each section of :data:`PAGE_MAPS`
+    followed by its map (the result over its catalog's districts and reference maps; see
+    :mod:`catalog.resultmap`), Leaflet inside the page, so it opens offline."""
+    import markdown
+
+    from .resultmap import open_result
+    from .store import DistrictCatalog
+    from .webmap import write_page
+
+    parts = ("\n" + report_md).split("\n## ")
+    body, maps, places = [markdown.markdown(parts[0], extensions=["tables"])], [], {}
+    for part in parts[1:]:
+        body.append(markdown.markdown("## " + part, extensions=["tables"]))
+        title = part.split("\n", 1)[0].strip()
+        if title in PAGE_MAPS:
+            result, catalog = PAGE_MAPS[title]
+            if (out / result).is_file() and (out / catalog).is_dir():
+                res = open_result(out / result, DistrictCatalog.open(out / catalog))
+                places[len(maps)] = f"<!-- map {len(maps)} -->"
+                body.append(places[len(maps)])
+                maps.append(res.view)
+    html = "<div class='report'>" + "\n".join(body) + "</div>"
+    return write_page(out / "index.html", "Deep Urban Signatures: demo", maps, body_html=html, places=places)

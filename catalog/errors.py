@@ -49,3 +49,12 @@ class CorruptCatalog(CatalogError, ValueError):
 
 class ClusterError(CatalogError, ConnectionError):
     """No Dask cluster at the given address, or dask.distributed not installed."""
+
+
+class ViewError(CatalogError, ValueError):
+    """A result ``dus view`` cannot show: not a file the project writes, nothing in it, or
+    positions off the catalog's districts."""
+
+
+class AddressInUse(CatalogError, OSError):
+    """The live map's port is taken (or the address cannot be bound)."""

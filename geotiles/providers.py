@@ -12,6 +12,9 @@ A provider is named by a *spec* string, resolved by :func:`resolve_provider`:
     A local pyramid ``DIR/{z}/{x}/{y}.ext`` (any image extension).
 ``synthetic:CITY/ROLE``
     The built-in synthetic city, rendered in-process (``synthetic:synthetic7/reference``).
+``Esri.WorldImagery``, ``OpenStreetMap.Mapnik``, ...
+    Any provider xyzservices knows, by its name (:func:`xyz_provider`): its URL template,
+    subdomains, zoom limit and attribution; the same names ``dus view --basemap`` takes.
 
 An HTTP provider has a URL template; any other carries a *tile source* (a callable
 tile -> bytes, see :mod:`geotiles.sources`) that the downloader calls instead. To add
@@ -175,7 +178,38 @@ def resolve_provider(spec: str) -> Provider:
         if not is_pyramid(path):
             raise ProviderError(f"{path} holds no tile pyramid (expected DIR/{{z}}/{{x}}/{{y}}.png or similar)")
         return Provider(name=path.name or "directory", template=str(path), source=directory_source(path))
+    if "." in spec and "/" not in spec and not path.exists():
+        return xyz_provider(spec)
     raise ProviderError(
         f"unknown provider {spec!r}: use a preset ({', '.join(PRESETS)}), a URL template "
-        "with {z}/{x}/{y}, a tile directory, or synthetic:CITY/ROLE"
+        "with {z}/{x}/{y}, a tile directory, synthetic:CITY/ROLE, or an xyzservices name (Esri.WorldImagery)"
     )
+
+
+def xyz_provider(name: str) -> Provider:
+    """The xyzservices provider of that name (``Esri.WorldImagery``; case and dots do not
+    matter), as a :class:`Provider` with its template, subdomains, zoom limit and attribution.
+
+    Raises
+    ------
+    ProviderError
+        For a name xyzservices does not know, or a provider that needs an API key.
+    """
+    import warnings
+
+    try:
+        import xyzservices.providers as xyz
+    except ImportError:
+        raise ProviderError("web-map providers by name need xyzservices: pip install xyzservices") from None
+    try:
+        with warnings.catch_warnings():  # a few providers warn of keys on every lookup
+            warnings.simplefilter("ignore")
+            p = xyz.query_name(name)
+    except ValueError:
+        raise ProviderError(f"unknown provider {name!r}: xyzservices knows none of that name") from None
+    if p.requires_token():
+        raise ProviderError(f"provider {p.name} needs an API key: give its URL template with the key instead")
+    subs = tuple(p.get("subdomains", ()))
+    template = p.build_url(fill_subdomain=False) if subs else p.build_url()
+    return Provider(name=p.name, template=template, subdomains=subs, max_zoom=int(p.get("max_zoom", 19)),
+                    terms=str(p.get("attribution", p.name)))

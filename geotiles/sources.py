@@ -80,3 +80,52 @@ def expected_pattern(transform, width: int, height: int, zoom: int, size: int = 
     r = np.floor((ORIGIN_SHIFT - ys) / step).astype(np.int64)
     c, r = np.meshgrid(c, r)
     return np.stack([c % 251, r % 241, (c // 251 + 3 * (r // 241)) % 256], 0).astype(np.uint8)
+
+
+def maps_source(paths: list[str | Path], tile_size: int = 256) -> TileSource:
+    """Tiles rendered from GeoTIFF maps (any CRS), warped to the Web Mercator tile grid: PNG with
+    transparency where no map has a valid pixel, None where no map touches the tile. Each tile
+    opens the maps it needs (a rasterio dataset is not shared between the server's threads)."""
+    import io
+
+    import rasterio
+    from PIL import Image
+    from rasterio.enums import Resampling
+    from rasterio.transform import from_bounds
+    from rasterio.warp import reproject, transform_bounds
+
+    boxes = []
+    for p in paths:
+        try:
+            with rasterio.open(p) as src:
+                boxes.append((Path(p), transform_bounds(src.crs, "EPSG:3857", *src.bounds), src.count))
+        except rasterio.errors.RasterioError as exc:
+            raise ProviderError(f"cannot read the map {p}: {exc}") from None
+
+    def source(tile: mercantile.Tile) -> bytes | None:
+        b = mercantile.xy_bounds(tile)
+        hits = [(p, n) for p, (w, s, e, nn), n in boxes if w < b.right and e > b.left and s < b.top and nn > b.bottom]
+        if not hits:
+            return None
+        dst = from_bounds(b.left, b.bottom, b.right, b.top, tile_size, tile_size)
+        rgba = np.zeros((4, tile_size, tile_size), np.uint8)
+        for p, count in hits:
+            with rasterio.open(p) as src:
+                bands = [1, 1, 1] if count < 3 else [1, 2, 3]
+                rgb = np.zeros((3, tile_size, tile_size), np.uint8)
+                alpha = np.zeros((tile_size, tile_size), np.uint8)
+                for i, band in enumerate(bands):
+                    reproject(rasterio.band(src, band), rgb[i], dst_transform=dst, dst_crs="EPSG:3857",
+                              resampling=Resampling.bilinear)
+                reproject(src.dataset_mask(), alpha, src_transform=src.transform, src_crs=src.crs,
+                          dst_transform=dst, dst_crs="EPSG:3857", resampling=Resampling.nearest)
+            take = (alpha > 0) & (rgba[3] == 0)
+            rgba[:3, take] = rgb[:, take]
+            rgba[3, take] = 255
+        if not rgba[3].any():
+            return None
+        buf = io.BytesIO()
+        Image.fromarray(np.moveaxis(rgba, 0, -1), "RGBA").save(buf, format="PNG")
+        return buf.getvalue()
+
+    return source

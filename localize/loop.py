@@ -104,13 +104,16 @@ class LoopResult:
 class DroneLoop:
     """Tracks footage and sends its fixes (see the module's docstring): ``links`` each have
     ``send(fix)``; ``log`` records every message; ``autopilot`` gives readings (``readings()``,
-    a :class:`~localize.links.MavlinkLink`); ``progress(what, done, total)``."""
+    a :class:`~localize.links.MavlinkLink`); ``progress(what, done, total)``; ``watchers`` are
+    told of every frame (``frame(frame_track)``, its truth added) and message (``message(fix,
+    latency_s)``), and must return at once (the live map: :class:`catalog.livemap.LiveMap`)."""
 
     def __init__(self, tracker: Tracker, links=(), options: LoopOptions | None = None, *,
-                 log: MessageLog | None = None, autopilot=None, progress=None, on_frame=None) -> None:
+                 log: MessageLog | None = None, autopilot=None, progress=None, on_frame=None, watchers=()) -> None:
         self.tracker, self.links, self.opt = tracker, list(links), options or LoopOptions()
         self.log, self.autopilot, self.progress = log, autopilot, progress
         self.on_frame = on_frame  # on_frame(frame_track, footage_frame) after each frame is tracked
+        self.watchers = list(watchers)
         self.missing: dict[str, int] = {}  # frames skipped for a reading nobody gave, by reading
 
     # -- one frame ------------------------------------------------------------------------------
@@ -139,6 +142,8 @@ class DroneLoop:
             if truth.district is None and not truth.outside:  # an SRT's truth: the district from the maps
                 truth = replace(truth, district=self.tracker.district_at(truth.lon, truth.lat))
             add_truth(ft, truth)
+        for w in self.watchers:
+            w.frame(ft)
         return ft, self.tracker.state(fr.time_s, fr.index, ft.confidence), amsl
 
     def _send(self, result: LoopResult, fix: GnssFix, latency: float | None) -> None:
@@ -146,6 +151,8 @@ class DroneLoop:
             link.send(fix)
         if self.log is not None:
             self.log.write(fix, latency)
+        for w in self.watchers:
+            w.message(fix, latency)
         result.sent.append(Sent(fix, time.monotonic(), latency))
 
     def _fix(self, state: TrackState | None, flight_s: float, unix_s: float, amsl: float | None) -> GnssFix:

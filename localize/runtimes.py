@@ -180,3 +180,23 @@ def make_runtime(name: str, precision: str, module: nn.Module, device: torch.dev
     if device.type != "cpu":
         raise RuntimeUnavailable(f"the {name} runtime runs on the CPU here: use --runtime torch for --device {device}")
     return ExportedRuntime(name, module, tag, precision)
+
+
+def cpu_has_bf16() -> bool:
+    """Whether this CPU has bf16 matrix units (Intel AMX or AVX512-BF16; read from /proc/cpuinfo,
+    so False off Linux)."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text(errors="replace")
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def fastest_cpu_runtime() -> tuple[str, str]:
+    """(runtime, precision) that run a backbone fastest on this machine's CPU: OpenVINO where it is
+    installed, at bf16 where the CPU has bf16 units (:func:`cpu_has_bf16`), else torch fp32."""
+    import importlib.util
+
+    if importlib.util.find_spec("openvino") is None or importlib.util.find_spec("onnx") is None:
+        return "torch", "fp32"
+    return "openvino", "bf16" if cpu_has_bf16() else "fp32"

@@ -170,6 +170,8 @@ def test_demo_killed_five_times_then_rerun(killed_demo, tmp_path):
     assert pos["type"] == "FeatureCollection" and len(pos["features"]) == q["queries"] == 7 * 6
     assert q["refined"]["median_m"] < 10 and q["retrieval"]["mean_m"] < 100
     assert "## Where in the district?" in (out / "report.md").read_text()
+    page = (out / "index.html").read_text()  # the report as a page, its map's data inside it
+    assert page.count("class='dus-map-data'") == 1 and page.count('"className":"dus-predicted"') == q["queries"]
     cat = DistrictCatalog.open(out / "catalog")
     for d in cat.districts():
         assert all(not a.changed(verify=True) for a in d.artefacts.values()), d.slug

@@ -9,6 +9,7 @@ import math
 import os
 import select
 import shutil
+import socket
 import threading
 import time
 from pathlib import Path
@@ -172,6 +173,22 @@ def _read_pty(master: int, into: bytearray, stop: threading.Event) -> None:
                 return
 
 
+def _watch_live(port: int, events: list, stop: threading.Event) -> None:
+    """A live-map viewer: connect to /events as soon as the port listens; keep each line."""
+    import urllib.request
+
+    while not stop.is_set():
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/events", timeout=30) as r:
+                for raw in r:
+                    line = raw.decode().strip()
+                    if line and not line.startswith(":"):
+                        events.append(line)
+                return
+        except OSError:
+            time.sleep(0.02)
+
+
 def test_video_and_srt_through_the_loop_to_mavlink_and_nmea(demo_flight, tmp_path, run_dus):
     """``dus fly``'s flight as an H.264 video and its SRT, tracked by ``dus track`` sending
     GPS_INPUT to a MAVLink peer and NMEA to a pseudo-terminal: every message decodes; no fix
@@ -192,13 +209,20 @@ def test_video_and_srt_through_the_loop_to_mavlink_and_nmea(demo_flight, tmp_pat
     reader = threading.Thread(target=_read_pty, args=(master, nmea, stop), daemon=True)
     reader.start()
     log = tmp_path / "sent.geojsons"
+    with socket.socket() as s:  # a free port for the live map, and a viewer that waits for it
+        s.bind(("127.0.0.1", 0))
+        web = s.getsockname()[1]
+    events: list[str] = []
+    viewer = threading.Thread(target=_watch_live, args=(web, events, stop), daemon=True)
+    viewer.start()
     try:
         code, stdout, err = run_dus(["track", video, "-c", out / "flight-catalog", "--mavlink",
                                      f"udpout:127.0.0.1:{peer.port}", "--nmea", os.ttyname(slave), "--log", log,
-                                     "-o", tmp_path / "tr.geojson", "-q"])
+                                     "--web", f"127.0.0.1:{web}", "-o", tmp_path / "tr.geojson", "-q"])
         time.sleep(0.3)
     finally:
         stop.set()
+        viewer.join(2)
         reader.join(2)
         peer.close()
         os.close(master)
@@ -233,6 +257,10 @@ def test_video_and_srt_through_the_loop_to_mavlink_and_nmea(demo_flight, tmp_pat
     logged = [json.loads(line.lstrip("\x1e")) for line in log.read_text().split("\n") if line]  # RS starts each
     assert [r["properties"]["fix_type"] for r in logged] == [m.fix_type for m in msgs]
     assert all((r["geometry"] is None) == (r["properties"]["fix_type"] == 0) for r in logged)
+    # the live map's viewer saw every frame and every message, as they were sent
+    assert sum(e == "event: frame" for e in events) == 16 and events[-2:] == ["event: end", "data: {}"]
+    live_fix = [json.loads(e[6:])["fix_type"] for i, e in enumerate(events) if events[i - 1] == "event: fix"]
+    assert live_fix == [m.fix_type for m in msgs]
     png = {int(r.split(",")[0]): r for r in (out / "track.csv").read_text().splitlines()[1:]}
     header = (out / "track.csv").read_text().splitlines()[0].split(",")
     col = header.index("error_m")

@@ -2,8 +2,8 @@
 
 One module per group of stages: :mod:`.tiles` (fetch, serve, patches),
 :mod:`.models` (train, evaluate, classify, sweep), :mod:`.positions` (index, locate,
-evaluate-retrieval), :mod:`.pipeline` (catalog, build, demo), :mod:`.flights` (fly, track); :mod:`.options` holds
-:func:`~.options.run_cli` and every shared option. Commands import the libraries they
+evaluate-retrieval), :mod:`.pipeline` (catalog, build, demo), :mod:`.flights` (fly, track),
+:mod:`.maps` (view); :mod:`.options` holds :func:`~.options.run_cli` and every shared option. Commands import the libraries they
 call when they run, so ``dus --help`` and the tile commands start without PyTorch.
 """
 
@@ -14,7 +14,7 @@ from collections.abc import Sequence
 
 import click
 
-from . import flights, models, pipeline, positions, tiles
+from . import flights, maps, models, pipeline, positions, tiles
 from .options import run_cli
 
 
@@ -24,7 +24,7 @@ def dus() -> None:
     """Deep Urban Signatures: localize a drone against on-board satellite maps."""
 
 
-for _module in (pipeline, tiles, models, positions, flights):
+for _module in (pipeline, tiles, models, positions, flights, maps):
     for _cmd in _module.COMMANDS:
         dus.add_command(_cmd)
 

@@ -154,13 +154,16 @@ def fly_cmd(root, path_file, random_path, altitude, fov, size_px, frames, speed,
 @click.option("--alt-amsl", "alt_amsl_m", type=FiniteFloat(), default=None,
               help="Altitude above sea level to report, m, where neither the autopilot nor the telemetry "
                    "gives one [default: 2-D fixes].")
+@click.option("--web", "web_address", default=None, metavar="[HOST:]PORT",
+              help="Serve a live map that follows the track at http://HOST:PORT/ (read-only; HOST 127.0.0.1 "
+                   "unless given; PORT 0 for any free one).")
 @backbone_run_options
 @output_option
 @overwrite_option
 @quiet_option
 def track_cmd(source, root, srt_path, fov, altitude, calibration_path, pitch_deg, refine, heading_tolerance_deg,
               min_confidence, single_frame, mavlink_url, nmea_dest, rate_hz, log_path, watch, realtime, coast_s,
-              alt_amsl_m, device, runtime, precision, output, overwrite, quiet):
+              alt_amsl_m, web_address, device, runtime, precision, output, overwrite, quiet):
     """Localize every frame of SOURCE from its frames and readings, fused over time, and send the
     fixes to an autopilot (--mavlink, --nmea) as they come.
 
@@ -207,6 +210,17 @@ def track_cmd(source, root, srt_path, fov, altitude, calibration_path, pitch_deg
         inputs = [path, srt_path]
     check_not_input(outputs, [*inputs, calibration_path, *cat.files()])
     maps = reference_maps(cat)  # checked before the work: a map gone is one line now, not after every frame
+    live = None
+    if web_address is not None:  # bound before the work: a port taken is one line now
+        from ..livemap import LiveMap, is_loopback, live_page, parse_address
+
+        host, port = parse_address(web_address)
+        if not is_loopback(host):
+            click.echo(f"warning: the live map listens on {host}, beyond this machine: anyone who can reach it "
+                       "sees the drone's position", err=True)
+        live = LiveMap(live_page(cat), host, port, tiles=maps)
+        click.get_current_context().call_on_close(live.close)  # it stops with the command, however that ends
+        click.echo(f"live map: {live.url}", err=True)
     footage = open_footage(source, srt_path, watch=watch, fov_deg=fov, altitude_m=altitude, pitch_deg=pitch_deg)
     if calibration_path is None and path.is_dir() and (path / "calibration.yaml").is_file():
         calibration_path = path / "calibration.yaml"
@@ -235,13 +249,16 @@ def track_cmd(source, root, srt_path, fov, altitude, calibration_path, pitch_deg
                                                          alt_amsl_m=alt_amsl_m, calibration=calibration),
                              log=log, autopilot=next((k for k in links if isinstance(k, MavlinkLink)), None),
                              progress=progress_printer(quiet),
-                             on_frame=SingleFrames(locators, opts) if single_frame else None)
+                             on_frame=SingleFrames(locators, opts) if single_frame else None,
+                             watchers=[live] if live is not None else [])
             result = loop.run(footage)
     finally:
         for link in links:
             link.close()
         if log is not None:
             log.close()
+        if live is not None:
+            live.end()
     frames = result.frames
     if tracker.refusals and all(f.confidence is None for f in frames):
         raise FlightError(f"no frame could be searched: {tracker.refusals.most_common(1)[0][0]}")

@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from geotiles.files import dumps_json
-from localize.registry import FAST_BACKBONE
+from localize.registry import FAST_BACKBONE, PRECISIONS, RUNTIMES
 
 from ..build import STAGES
 from ..presets import PRESETS
@@ -157,16 +157,20 @@ def build_cmd(root, stages, districts, jobs, backbone, verify, scheduler, worker
 @district_size_option
 @jobs_option
 @backbone_option(default=FAST_BACKBONE, help="Classifier backbone (vgg16 is the paper's; about 2 minutes more).")
-@click.option("--no-flight", is_flag=True, help="Skip the flight across a district boundary (about 3 minutes).")
+@click.option("--no-flight", is_flag=True, help="Skip the flight across a district boundary (about a minute).")
+@click.option("--runtime", type=click.Choice(RUNTIMES), default=None,
+              help="What runs the flight's backbone [default: openvino where installed, else torch].")
+@click.option("--precision", type=click.Choice(PRECISIONS), default=None,
+              help="The flight's backbone arithmetic [default: bf16 with openvino on CPUs with bf16 units, else fp32].")
 @quiet_option
-def demo_cmd(out_dir, size_px, jobs, backbone, no_flight, quiet):
+def demo_cmd(out_dir, size_px, jobs, backbone, no_flight, runtime, precision, quiet):
     """Run the whole pipeline on the built-in synthetic city and write a report folder."""
     from geotiles.synthetic import DEMO_SIZE_PX
 
     from ..demo import run_demo
 
     run_demo(out_dir, size_px=size_px or DEMO_SIZE_PX, jobs=jobs, quiet=quiet, backbone=backbone, flight=not no_flight,
-             log=logger(quiet) or (lambda m: None))
+             runtime=runtime, precision=precision, log=logger(quiet) or (lambda m: None))
 
 
 COMMANDS = (catalog_group, build_cmd, demo_cmd)

@@ -85,28 +85,40 @@ def fetch_cmd(provider, bbox, geojson, zoom, gsd_m, crs, crop, cog, compress, ma
 @click.command("serve")
 @click.argument("directory", required=False, type=click.Path(path_type=Path))
 @click.option("--synthetic", type=click.Choice(CITIES), default=None, help="Serve the synthetic city.")
+@click.option("-c", "--catalog", "root", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Serve a catalog's maps (GeoTIFFs warped to Web Mercator tiles, PNG).")
 @click.option("--role", type=click.Choice(ROLES), default=ROLES[0], show_default=True,
-              help="Which rendering of the synthetic city.")
+              help="Which rendering of the synthetic city, or which of the catalog's maps.")
 @district_size_option
 @full_option
 @click.option("--host", default="127.0.0.1", show_default=True, help="Address to bind (loopback unless told).")
 @click.option("--port", type=click.IntRange(0, 65535), default=8000, show_default=True)
 @click.option("-v", "--verbose", is_flag=True, help="Log every request.")
-def serve_cmd(directory, synthetic, role, size_px, full, host, port, verbose):
-    """Serve tiles (XYZ, TMS and quadkey URLs) from a tile folder or the synthetic city."""
+def serve_cmd(directory, synthetic, root, role, size_px, full, host, port, verbose):
+    """Serve tiles (XYZ, TMS and quadkey URLs) from a tile folder, the synthetic city, or a
+    catalog's maps (what dus view --tiles and the live map draw)."""
     from geotiles.server import TileServer
-    from geotiles.sources import directory_source
+    from geotiles.sources import directory_source, maps_source
     from geotiles.synthetic import DEMO_SIZE_PX, SyntheticCity
 
-    if (directory is None) == (synthetic is None):
-        raise click.UsageError("give a tile DIRECTORY or --synthetic CITY")
+    if sum(x is not None for x in (directory, synthetic, root)) != 1:
+        raise click.UsageError("give one of a tile DIRECTORY, --synthetic CITY or --catalog DIR")
+    ext = "jpg"
     if directory is not None:
         source = directory_source(directory)
+    elif root is not None:
+        from ..store import DistrictCatalog
+
+        cat = DistrictCatalog.open(root)
+        paths = [a.path for d in cat.districts() if (a := d.artefacts.get(f"{role}-map")) and a.path.is_file()]
+        if not paths:
+            raise click.UsageError(f"the catalog at {root} has no {role} map yet: dus build -c {root} --stage fetch")
+        source, ext = maps_source(paths), "png"
     else:
         source = SyntheticCity(synthetic, role, None if full else (size_px or DEMO_SIZE_PX)).tile_bytes
     srv = TileServer(source, host=host, port=port, verbose=verbose)
     for scheme in ("xyz", "tms", "quadkey"):
-        click.echo(f"{scheme}: {srv.template(scheme)}")
+        click.echo(f"{scheme}: {srv.template(scheme, ext)}")
     sys.stdout.flush()
     try:
         srv.serve_forever()
