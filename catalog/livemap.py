@@ -5,7 +5,8 @@ districts and reference maps, Leaflet and the drawing code inside it, as every p
 :mod:`catalog.webmap`), and ``GET /events``, server-sent events: ``frame`` (the track's state,
 district, confidence after each frame) and ``fix`` (each message the loop sends: position,
 accuracy, latency). It reads, it never controls: every other path is 404, every other method
-405. A viewer joining late gets the last frame and the trail so far. The track publishes by
+405; bound to loopback, it answers only requests addressed to loopback (a page elsewhere that
+rebinds its name to 127.0.0.1 gets 403). A viewer joining late gets the last frame and the trail so far. The track publishes by
 appending to each viewer's bounded queue (:meth:`LiveMap.frame`, :meth:`LiveMap.message`):
 a slow viewer loses its oldest events, a gone one is dropped, and neither waits on the other
 nor slows the track.
@@ -67,6 +68,13 @@ def _empty_tile() -> bytes:
     return buf.getvalue()
 
 
+def _host_of(header: str) -> str:
+    """The host of a Host header (``127.0.0.1:8080``, ``[::1]:8080``, ``localhost``)."""
+    if header.startswith("["):
+        return header[1:].split("]", 1)[0]
+    return header.rsplit(":", 1)[0] if header.count(":") == 1 else header
+
+
 class _Viewer:
     def __init__(self, size: int) -> None:
         self.queue: deque[bytes] = deque(maxlen=size)
@@ -94,7 +102,10 @@ class _Handler(BaseHTTPRequestHandler):
     def do_GET(self) -> None:  # noqa: N802
         path = self.path.split("?", 1)[0]
         live = self.server.live
-        if path in ("/", "/index.html"):
+        if live.loopback and not is_loopback(_host_of(self.headers.get("Host", ""))):
+            # a page elsewhere that renamed itself to this address (DNS rebinding) reads nothing
+            self._reply(403, b"the live map answers requests for its own loopback address only\n")
+        elif path in ("/", "/index.html"):
             self._reply(200, live.page, "text/html; charset=utf-8")
         elif path == "/events" and self.command == "GET":
             self._events()
@@ -181,6 +192,7 @@ class LiveMap:
                                    f"{'the port is taken' if exc.errno == errno.EADDRINUSE else 'not allowed'} "
                                    "(give --web another port, or 0 for any free one)") from None
             raise AddressInUse(f"cannot serve the live map on {host}:{port}: {exc.strerror or exc}") from None
+        self.loopback = is_loopback(host)
         self._thread = threading.Thread(target=self._server.serve_forever, name="live-map", daemon=True)
         self._thread.start()
 
@@ -211,7 +223,7 @@ class LiveMap:
     def publish(self, kind: str, data: dict) -> None:
         """Send one event to every viewer (never blocks: a full queue drops its oldest event)."""
         body = json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                           for k, v in data.items()}, allow_nan=False, separators=(",", ":"))
+                           for k, v in data.items()}, allow_nan=False, separators=(",", ":"), default=float)
         msg = f"event: {kind}\ndata: {body}\n\n".encode()
         with self._lock:
             self.events += 1

@@ -326,6 +326,9 @@ def test_the_live_map_follows_a_replayed_flight(demo_flight, browser, tmp_path):
         with pytest.raises(urllib.error.HTTPError) as exc:
             urllib.request.urlopen(urllib.request.Request(live.url + "events", data=b"x", method="POST"), timeout=5)
         assert exc.value.code == 405
+        with pytest.raises(urllib.error.HTTPError) as exc:  # a name rebound to loopback (DNS rebinding)
+            urllib.request.urlopen(urllib.request.Request(live.url, headers={"Host": "evil.example"}), timeout=5)
+        assert exc.value.code == 403
 
 
 def test_bad_results_and_a_taken_port_are_one_line(results, tmp_path, run_dus, demo_flight):
