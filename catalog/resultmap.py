@@ -394,6 +394,7 @@ def footprint_polygon(lon: float, lat: float, side_m: float, heading_deg: float)
 def _flight(path: Path, overlay_px: int) -> Result:
     from localize.errors import FlightError
     from localize.flight import read_flight
+    from localize.queries import gsd_from_camera
 
     root = path if path.is_dir() else path.parent
     try:
@@ -407,7 +408,7 @@ def _flight(path: Path, overlay_px: int) -> Result:
     frames, foot, pts = [], [], []
     for r, t in zip(fl.readings, fl.truth or []):
         pts.append((t.lon, t.lat))
-        side = 2 * r.altitude_m * math.tan(math.radians(r.fov_deg) / 2)
+        side = gsd_from_camera(r.altitude_m, r.fov_deg, 1)  # the frame's width on the ground
         head = t.heading_deg if t.heading_deg is not None else 0.0
         frames.append(feature(point(t.lon, t.lat), {"radius": 4, "color": "#fff", "weight": 1, "fillColor": TRUTH,
                                                     "fillOpacity": 0.9, "className": "dus-frame"},

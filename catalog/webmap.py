@@ -229,35 +229,29 @@ def write_page(path: str | Path, title: str, maps: list[MapView], **kw) -> Path:
 # -- imagery ----------------------------------------------------------------------------------------
 
 def map_overlay(path: str | Path, name: str, max_px: int = 640) -> dict:
-    """A downsampled overlay of a GeoTIFF map, warped to Web Mercator (EPSG:3857: Leaflet's own
-    plane, so the picture lies where the map does): an image dict for an ``image`` layer, JPEG
-    where every pixel is valid, PNG with transparency where some are not."""
-    import rasterio
+    """A downsampled overlay of a district map, warped to Web Mercator (EPSG:3857: Leaflet's own
+    plane, so the picture lies where the map does; :meth:`geotiles.maps.DistrictMap.mercator`):
+    an image dict for an ``image`` layer, JPEG where every pixel is valid, PNG with transparency
+    where some are not."""
     from PIL import Image
-    from rasterio.enums import Resampling
-    from rasterio.vrt import WarpedVRT
     from rasterio.warp import transform_bounds
 
-    try:
-        with rasterio.open(path) as src, WarpedVRT(src, crs="EPSG:3857", resampling=Resampling.bilinear) as vrt:
-            k = max(vrt.width, vrt.height) / max_px
-            w, h = max(1, round(vrt.width / max(k, 1))), max(1, round(vrt.height / max(k, 1)))
-            bands = list(range(1, min(3, vrt.count) + 1))
-            rgb = vrt.read(bands, out_shape=(len(bands), h, w), resampling=Resampling.average)
-            mask = vrt.read_masks(1, out_shape=(h, w), resampling=Resampling.nearest)
-            west, south, east, north = transform_bounds(vrt.crs, "EPSG:4326", *vrt.bounds)
-    except rasterio.errors.RasterioError as exc:
-        raise ViewError(f"cannot read the map {path}: {exc}") from None
-    if rgb.dtype != np.uint8:
-        hi = float(np.percentile(rgb[:, mask > 0], 99.5)) if (mask > 0).any() else 1.0
-        rgb = np.clip(rgb / max(hi, 1e-9) * 255, 0, 255).astype(np.uint8)
-    img = np.moveaxis(np.repeat(rgb, 3, axis=0) if len(bands) == 1 else rgb, 0, -1)
+    from geotiles.maps import DistrictMap
+
+    with DistrictMap(path) as m:
+        bounds = m.mercator_bounds()
+        w_m, h_m = bounds[2] - bounds[0], bounds[3] - bounds[1]
+        k = max(w_m, h_m) / max_px
+        w, h = max(1, round(w_m / k)), max(1, round(h_m / k))
+        rgb, valid = m.mercator(bounds, w, h)
+    west, south, east, north = transform_bounds("EPSG:3857", "EPSG:4326", *bounds)
+    img = np.moveaxis(rgb, 0, -1)
     buf = io.BytesIO()
-    if (mask > 0).all():
+    if valid.all():
         Image.fromarray(img).save(buf, format="JPEG", quality=80)
         mime = "image/jpeg"
     else:
-        Image.fromarray(np.dstack([img, mask.astype(np.uint8)])).save(buf, format="PNG", optimize=True)
+        Image.fromarray(np.dstack([img, valid.astype(np.uint8) * 255])).save(buf, format="PNG", optimize=True)
         mime = "image/png"
     return {"url": f"data:{mime};base64,{base64.b64encode(buf.getvalue()).decode()}",
             "bounds": [[south, west], [north, east]], "name": name}

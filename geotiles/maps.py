@@ -427,6 +427,49 @@ class DistrictMap:
             parts.append(shape({"type": "Polygon", "coordinates": [np.column_stack([lon, lat]).tolist()]}))
         return mapping(unary_union(parts).buffer(0))
 
+    def mercator_bounds(self) -> tuple[float, float, float, float]:
+        """(left, bottom, right, top) of the map in Web Mercator metres (EPSG:3857)."""
+        from rasterio.warp import transform_bounds
+
+        return transform_bounds(self.crs, "EPSG:3857", *self.bounds)
+
+    def mercator(self, bounds: tuple[float, float, float, float], width: int, height: int
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """RGB and validity of the map warped into a Web Mercator grid: ``bounds`` (left, bottom,
+        right, top, EPSG:3857 metres) in ``width`` x ``height`` pixels (bilinear; outside the map
+        black and invalid). The map is read at about twice the grid's resolution, not more.
+
+        Returns
+        -------
+        rgb : ndarray, uint8, (3, height, width)
+        valid : ndarray, bool, (height, width)
+        """
+        from rasterio.transform import from_bounds
+        from rasterio.warp import reproject, transform_bounds
+
+        dst = from_bounds(*bounds, width, height)
+        rgb = np.zeros((3, height, width), np.uint8)
+        valid = np.zeros((height, width), np.uint8)
+        west, south, east, north = transform_bounds("EPSG:3857", self.crs, *bounds)
+        inv = ~self.transform
+        cols, rows = zip(*(inv * xy for xy in ((west, north), (east, north), (west, south), (east, south))))
+        c0, c1 = max(0.0, min(cols)), min(float(self.width), max(cols))
+        r0, r1 = max(0.0, min(rows)), min(float(self.height), max(rows))
+        if c1 <= c0 or r1 <= r0:
+            return rgb, valid.astype(bool)
+        src = Window(c0, r0, c1 - c0, r1 - r0)
+        k = max(1.0, min(src.width / (2 * width), src.height / (2 * height)))
+        shape = (max(1, round(src.height / k)), max(1, round(src.width / k)))
+        img, ok = self.read(src, shape)
+        at = self.window_transform(src) * Affine.scale(src.width / shape[1], src.height / shape[0])
+        with self._reading():
+            for i in range(3):
+                reproject(img[i], rgb[i], src_transform=at, src_crs=self.crs, dst_transform=dst,
+                          dst_crs="EPSG:3857", resampling=Resampling.bilinear)
+            reproject(ok.astype(np.uint8), valid, src_transform=at, src_crs=self.crs, src_nodata=None,
+                      dst_transform=dst, dst_crs="EPSG:3857", dst_nodata=0, resampling=Resampling.nearest)
+        return rgb, valid.astype(bool)
+
     def thumbnail(self, max_px: int = 320, background: int = 255) -> np.ndarray:
         """An overview (h, w, 3) uint8 of the whole map, its longer side ``max_px``; masked pixels
         take the ``background`` grey level."""

@@ -83,43 +83,38 @@ def expected_pattern(transform, width: int, height: int, zoom: int, size: int = 
 
 
 def maps_source(paths: list[str | Path], tile_size: int = 256) -> TileSource:
-    """Tiles rendered from GeoTIFF maps (any CRS), warped to the Web Mercator tile grid: PNG with
-    transparency where no map has a valid pixel, None where no map touches the tile. Each tile
-    opens the maps it needs (a rasterio dataset is not shared between the server's threads)."""
+    """Tiles rendered from district maps (GeoTIFFs in any CRS, read as :class:`~geotiles.maps.DistrictMap`
+    reads them), warped to the Web Mercator tile grid: PNG with transparency where no map has a
+    valid pixel, None where no map touches the tile. Each server thread opens the maps once, for
+    itself (a rasterio dataset is not shared between threads)."""
     import io
+    import threading
 
-    import rasterio
     from PIL import Image
-    from rasterio.enums import Resampling
-    from rasterio.transform import from_bounds
-    from rasterio.warp import reproject, transform_bounds
+
+    from .maps import DistrictMap
 
     boxes = []
     for p in paths:
-        try:
-            with rasterio.open(p) as src:
-                boxes.append((Path(p), transform_bounds(src.crs, "EPSG:3857", *src.bounds), src.count))
-        except rasterio.errors.RasterioError as exc:
-            raise ProviderError(f"cannot read the map {p}: {exc}") from None
+        with DistrictMap(p) as m:
+            boxes.append((Path(p), m.mercator_bounds()))
+    local = threading.local()
+
+    def opened(p: Path) -> DistrictMap:
+        maps = local.__dict__.setdefault("maps", {})
+        if p not in maps:
+            maps[p] = DistrictMap(p)
+        return maps[p]
 
     def source(tile: mercantile.Tile) -> bytes | None:
         b = mercantile.xy_bounds(tile)
-        hits = [(p, n) for p, (w, s, e, nn), n in boxes if w < b.right and e > b.left and s < b.top and nn > b.bottom]
+        hits = [p for p, (w, s, e, n) in boxes if w < b.right and e > b.left and s < b.top and n > b.bottom]
         if not hits:
             return None
-        dst = from_bounds(b.left, b.bottom, b.right, b.top, tile_size, tile_size)
         rgba = np.zeros((4, tile_size, tile_size), np.uint8)
-        for p, count in hits:
-            with rasterio.open(p) as src:
-                bands = [1, 1, 1] if count < 3 else [1, 2, 3]
-                rgb = np.zeros((3, tile_size, tile_size), np.uint8)
-                alpha = np.zeros((tile_size, tile_size), np.uint8)
-                for i, band in enumerate(bands):
-                    reproject(rasterio.band(src, band), rgb[i], dst_transform=dst, dst_crs="EPSG:3857",
-                              resampling=Resampling.bilinear)
-                reproject(src.dataset_mask(), alpha, src_transform=src.transform, src_crs=src.crs,
-                          dst_transform=dst, dst_crs="EPSG:3857", resampling=Resampling.nearest)
-            take = (alpha > 0) & (rgba[3] == 0)
+        for p in hits:
+            rgb, valid = opened(p).mercator((b.left, b.bottom, b.right, b.top), tile_size, tile_size)
+            take = valid & (rgba[3] == 0)  # where maps overlap, the first listed wins
             rgba[:3, take] = rgb[:, take]
             rgba[3, take] = 255
         if not rgba[3].any():
