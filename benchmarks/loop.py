@@ -184,14 +184,22 @@ def main() -> None:
             summary = json.loads(proc.stdout)
             r = {"seed": seed, "frame_rate_hz": rate, "frames": plan.frames, "realtime": args.realtime,
                  "loop": summary["loop"], "received": message_row(rx.got, flight, args.realtime),
-                 "track": {k: summary.get(k) for k in ("converged_at", "wrong", "coverage95")},
+                 "track": {**{k: summary.get(k) for k in ("converged_at", "wrong", "coverage95",
+                                                          "district_accuracy_after")},
+                           "tracked_share": (summary.get("error_m") or {}).get("tracked_share")},
                  "track_median_m": (summary.get("error_m") or {}).get("median"), "wall_s": round(wall, 1)}
             if args.compare_png:
                 png = subprocess.run([*DUS, "track", str(flight), "-c", str(root), "--refine", "--device", args.device,
                                       "-o", str(work / f"track-{name}-png.geojson"), "--overwrite", "-q"],
                                      capture_output=True, text=True)
                 if png.returncode == 0:
-                    r["png_track_median_m"] = (json.loads(png.stdout).get("error_m") or {}).get("median")
+                    ps = json.loads(png.stdout)
+                    e = ps.get("error_m") or {}
+                    r["png_track_median_m"] = e.get("median")
+                    r["png_track"] = {"converged_at": ps.get("converged_at"), "wrong": ps.get("wrong"),
+                                      "coverage95": ps.get("coverage95"), "tracked_share": e.get("tracked_share"),
+                                      "district_accuracy_after": ps.get("district_accuracy_after"),
+                                      **{k: e.get(k) for k in ("median", "p95", "max")}}
             rows.append(r)
             print(json.dumps(r), flush=True)
     print(json.dumps({"data": args.data, "seeds": args.seeds, "rates": args.rates, "seconds": seconds,

@@ -1,6 +1,8 @@
 """Simulated drone flights: what a downward camera sees along a path, and what the drone knows.
 
-A flight follows a path (lon/lat vertices, RFC 7946) at a constant ground speed, taking a
+A flight follows a path (lon/lat vertices, RFC 7946: its waypoints) at a constant ground speed,
+turning at each waypoint as an aircraft does, on an arc (a coordinated turn at a bank angle,
+30 degrees by default: a radius of ``v^2 / (g tan(bank))``), and takes a
 square frame every ``1 / rate`` seconds with a nadir camera of a given altitude and field of
 view (ground sampling distance ``2 h tan(fov / 2) / size``). The frame's top points along
 the path (its heading, degrees clockwise from north). Frames are rendered from district maps
@@ -33,6 +35,7 @@ import re
 import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 
 import cv2
@@ -210,6 +213,77 @@ def random_path(maps: dict[str, DistrictMap], rng: np.random.Generator, district
     return check_path([pts[i] for i in order])
 
 
+#: Standard gravity (m/s^2): a coordinated turn at bank angle b and speed v has radius v^2 / (g tan b).
+G_MPS2 = 9.80665
+
+
+def turn_radius_m(speed_mps: float, bank_deg: float) -> float:
+    """The radius (m) of a coordinated turn at ``speed_mps`` (m/s) and ``bank_deg`` (degrees)."""
+    return speed_mps ** 2 / (G_MPS2 * math.tan(math.radians(bank_deg)))
+
+
+def flown_path(pts: Sequence[tuple[float, float]], radius_m: float, step_deg: float = 2.0) -> list[tuple[float, float]]:
+    """The path flown through the waypoints ``pts`` (lon, lat): at each inner waypoint the
+    corner is cut by an arc of ``radius_m`` (m) tangent to both legs, tighter where a leg is too
+    short for it (an arc takes at most half of either leg, so a turn that folds back on its leg
+    is flown nearly on the spot). The arcs have a vertex every ``step_deg`` degrees of turn. The
+    geometry is worked in an azimuthal equidistant plane centred on the path (true metres within
+    a few kilometres of its centre); the first and last waypoints are kept as they are."""
+    pts = [(float(x), float(y)) for x, y in pts]
+    if len(pts) < 3 or radius_m <= 0:
+        return pts
+    plane = _Plane(pts)
+    return plane.lonlat(_fillet(plane.xy, radius_m, step_deg), pts)
+
+
+class _Plane:
+    """An azimuthal equidistant plane (x east, y north, m) centred on a path's waypoints."""
+
+    def __init__(self, pts: Sequence[tuple[float, float]]) -> None:
+        from pyproj import Transformer
+
+        lon0, lat0 = (float(v) for v in np.mean(np.array(pts, np.float64), axis=0))
+        self.t = Transformer.from_crs("EPSG:4326", f"+proj=aeqd +lat_0={lat0} +lon_0={lon0} +datum=WGS84 +units=m",
+                                      always_xy=True)
+        self.xy = np.array(self.t.transform(*np.array(pts, np.float64).T)).T
+
+    def lonlat(self, xy: np.ndarray, ends: Sequence[tuple[float, float]]) -> list[tuple[float, float]]:
+        lon, lat = self.t.transform(*xy.T, direction="INVERSE")
+        out = [(float(x), float(y)) for x, y in zip(lon, lat)]
+        out[0], out[-1] = tuple(ends[0]), tuple(ends[-1])
+        return out
+
+
+def _fillet(xy: np.ndarray, radius_m: float, step_deg: float) -> np.ndarray:
+    out = [xy[0]]
+    for a, b, c in zip(xy[:-2], xy[1:-1], xy[2:]):
+        u, w = b - a, c - b
+        lu, lw = float(np.hypot(*u)), float(np.hypot(*w))
+        if lu <= 0 or lw <= 0:
+            out.append(b)
+            continue
+        u, w = u / lu, w / lw
+        turn = math.atan2(u[0] * w[1] - u[1] * w[0], float(u @ w))  # signed, anticlockwise positive
+        if abs(turn) < math.radians(0.5):
+            out.append(b)
+            continue
+        half = math.tan(abs(turn) / 2)
+        tangent = min(radius_m * half, 0.5 * lu, 0.5 * lw)
+        r = tangent / half
+        start = b - u * tangent
+        centre = start + np.array([-u[1], u[0]]) * math.copysign(r, turn)  # on the inside of the turn
+        steps = max(1, math.ceil(math.degrees(abs(turn)) / step_deg))
+        a0 = math.atan2(*(start - centre)[::-1])
+        ang = a0 + turn * np.arange(steps + 1) / steps
+        out.extend(centre + r * np.stack([np.cos(ang), np.sin(ang)], 1))
+    out.append(xy[-1])
+    return np.array(out)
+
+
+def _plane_length(xy: np.ndarray) -> float:
+    return float(np.sum(np.hypot(*np.diff(xy, axis=0).T)))
+
+
 def _point(lon: float, lat: float):
     from shapely.geometry import Point
 
@@ -251,6 +325,8 @@ class FlightPlan:
     #: either side of it from frame to frame (uniform, seeded); the telemetry reports it
     pitch_deg: float = 0.0
     pitch_jitter_deg: float = 0.0
+    #: the bank angle of the turns at the waypoints (degrees; see :func:`flown_path`)
+    bank_deg: float = 30.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "path", tuple(check_path(self.path)))
@@ -272,20 +348,49 @@ class FlightPlan:
                               "narrow the field of view")
         if not 0 <= self.seed < 2 ** 63:
             raise FlightError(f"seed must be a whole number from 0 to 2**63 - 1, got {self.seed}")
+        if not (math.isfinite(self.bank_deg) and 1 <= self.bank_deg <= 75):
+            raise FlightError(f"bank_deg must lie within 1 to 75 degrees, got {self.bank_deg}")
+
+    @cached_property
+    def _flown(self) -> tuple[float, list[tuple[float, float]]]:
+        pts = list(self.path)
+        if len(pts) < 3:
+            v = self.speed_mps if self.speed_mps is not None else path_length_m(pts) * self.rate_hz / (self.frames - 1)
+            return v, pts
+        plane = _Plane(pts)
+
+        def flown(v: float) -> np.ndarray:
+            return _fillet(plane.xy, turn_radius_m(v, self.bank_deg), 2.0)
+
+        per = self.rate_hz / (self.frames - 1)
+        if self.speed_mps is not None:
+            return self.speed_mps, plane.lonlat(flown(self.speed_mps), pts)
+        # the default speed spreads the frames over the flown path, whose turns depend on the
+        # speed: the one speed whose path is as long as the frames span (bisection; the flown
+        # length falls as the speed, and so the radius, grows)
+        lo, hi = 0.0, _plane_length(plane.xy) * per
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if _plane_length(flown(mid)) * per > mid else (lo, mid)
+        path = plane.lonlat(flown(lo), pts)
+        return path_length_m(path) * per, path
 
     @property
     def speed(self) -> float:
         """Ground speed (m/s)."""
-        if self.speed_mps is not None:
-            return self.speed_mps
-        return path_length_m(self.path) * self.rate_hz / (self.frames - 1)
+        return self._flown[0]
+
+    @property
+    def flown(self) -> list[tuple[float, float]]:
+        """The path flown (lon, lat): the waypoints' corners cut by the turns."""
+        return self._flown[1]
 
     def poses(self) -> list[FramePose]:
         """The true pose of every frame (frames past the path's end are not flown)."""
         t = np.arange(self.frames) / self.rate_hz
         d = self.speed * t
-        keep = d <= path_length_m(self.path) + 1e-6
-        lon, lat, head = sample_path(self.path, d[keep])
+        keep = d <= path_length_m(self.flown) + 0.01 * self.speed / self.rate_hz  # the last frame at the end
+        lon, lat, head = sample_path(self.flown, d[keep])
         n = int(keep.sum())
         pitch = np.full(n, float(self.pitch_deg))
         if self.pitch_jitter_deg:
@@ -492,14 +597,14 @@ def fly(plan: FlightPlan, maps: dict[str, DistrictMap], out_dir: str | Path, *, 
         _write_poses(tmp / POSES_FILE, poses, plan)
         doc = {"path": [list(p) for p in plan.path], "frames": len(poses), "speed_mps": plan.speed,
                "rate_hz": plan.rate_hz, "camera": asdict(plan.camera), "faults": asdict(plan.faults),
-               "seed": plan.seed, "length_m": path_length_m(plan.path),
+               "seed": plan.seed, "length_m": path_length_m(plan.flown), "bank_deg": plan.bank_deg,
                "pitch_deg": plan.pitch_deg, "pitch_jitter_deg": plan.pitch_jitter_deg}
         atomic_write_text(tmp / FLIGHT_FILE, dumps_json(doc, indent=2) + "\n")
         _move_in(tmp, out)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     names = sorted({p.district for p in poses if p.district})
-    return FlightSummary(out, len(poses), int(covered), min(plan.speed * poses[-1].time_s, path_length_m(plan.path)),
+    return FlightSummary(out, len(poses), int(covered), min(plan.speed * poses[-1].time_s, path_length_m(plan.flown)),
                          poses[-1].time_s, names, sum(p.outside for p in poses))
 
 

@@ -17,7 +17,8 @@ velocity.
 * A hypothesis that answers from frames of their own agree with (``confirm_score``), through the
   measured motion between them (each scores its confidence, halved if not its frame's best;
   nothing when the frame's two most confident answers tie, as a street grid's copies do),
-  that no rival comes close to (``confirm_margin``),
+  that no rival comes close to (``confirm_margin``; hypotheses whose positions gate each
+  other are one place, merged, not rivals),
   once every district has been searched since the track was lost, becomes the **track**, on
   probation: it reports no position until ``probation_fixes`` searches around it were fixes,
   and is dropped by a confident answer outside its gate or more searches than that without
@@ -275,6 +276,25 @@ SCALE_SIGMA = 0.06
 LEAST_TURN_DEG, LEAST_SCALE = 5.0, 0.04
 #: Squared Mahalanobis distance a fix may lie from the prediction (99.9 % of a 2-D normal).
 GATE = 13.8
+
+
+def _merged(hypotheses: list[_Hypothesis]) -> list[_Hypothesis]:
+    """Hypotheses (best first) whose positions gate each other are one place, not rivals: each
+    is taken into the first better one it gates with (its position a fix of that filter, its
+    last answer kept if later). The score kept is the better one's: the same frames may have
+    scored both (a frame's best answer one, its second the other)."""
+    kept: list[_Hypothesis] = []
+    for h in hypotheses:
+        for k in kept:
+            d = h.filter.x[:2] - k.filter.x[:2]
+            if float(d @ np.linalg.solve(k.filter.p[:2, :2] + h.filter.p[:2, :2], d)) <= GATE:
+                k.filter.update(h.filter.x[:2], h.filter.sigma_m)
+                if h.last_s > k.last_s:
+                    k.last_s, k.last = h.last_s, h.last
+                break
+        else:
+            kept.append(h)
+    return kept
 
 
 class Tracker:
@@ -586,7 +606,7 @@ class Tracker:
                 f = _Filter(z, np.zeros(2), sigma, opt.max_speed_mps / 2)
                 self.hypotheses.append(_Hypothesis(f, weight, time_s, c))
                 taken.add(len(self.hypotheses) - 1)
-        self.hypotheses = sorted(self.hypotheses, key=lambda h: (-h.score, -h.last_s))[:opt.hypotheses]
+        self.hypotheses = _merged(sorted(self.hypotheses, key=lambda h: (-h.score, -h.last_s)))[:opt.hypotheses]
         if not self.hypotheses:
             return "search", False, answer
         best, rival = self.hypotheses[0], max((h.score for h in self.hypotheses[1:]), default=0.0)

@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 import rasterio
 from conftest import leftovers, make_map
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from rasterio.windows import Window
 
 from geotiles.maps import DistrictMap
@@ -21,9 +23,11 @@ from localize.flight import (
     FlightPlan,
     FramePose,
     FrameRenderer,
+    flown_path,
     fly,
     read_flight,
     read_path,
+    turn_radius_m,
 )
 
 
@@ -49,6 +53,68 @@ def test_bad_paths_are_refused(tmp_path):
     (tmp_path / "bad.geojson").write_text("{not json")
     with pytest.raises(FlightError, match="cannot read"):
         read_path(tmp_path / "bad.geojson")
+
+
+def _plane(pts=None):
+    """An azimuthal equidistant plane (m) centred at 31.3 E, 30.05 N: the points in it, and its transformer."""
+    from pyproj import Transformer
+
+    t = Transformer.from_crs("EPSG:4326", "+proj=aeqd +lat_0=30.05 +lon_0=31.3 +datum=WGS84", always_xy=True)
+    return (None if pts is None else np.array(t.transform(*np.array(pts, np.float64).T)).T), t
+
+
+@settings(max_examples=25, deadline=None)
+@given(turn=st.floats(5, 170), heading=st.floats(0, 360), speed=st.floats(15, 60), left=st.booleans())
+def test_a_waypoint_is_turned_on_the_arc_the_bank_angle_allows(turn, heading, speed, left):
+    """Legs long enough for the turn: the flown path passes the corner at r (1 / cos(turn / 2) - 1), the
+    heading turns no faster than a coordinated turn at 30 degrees of bank (g tan(bank) / v), the
+    speed stays the same, and the path is flown to its last waypoint."""
+    r = turn_radius_m(speed, 30.0)
+    leg = 2.5 * r * math.tan(math.radians(turn) / 2) + 200
+    h0, h1 = math.radians(heading), math.radians(heading + (-turn if left else turn))
+    xy = np.array([[0, 0], [leg * math.sin(h0), leg * math.cos(h0)]])
+    xy = np.vstack([xy, xy[1] + [leg * math.sin(h1), leg * math.cos(h1)]])
+    _, t = _plane()
+    pts = list(zip(*t.transform(*xy.T, direction="INVERSE")))
+    fl, _ = _plane(flown_path(pts, r))
+    seg_a, seg_b = fl[:-1], fl[1:]
+    # the distance from the corner to the flown polyline, against the arc's
+    d = seg_b - seg_a
+    k = np.clip(np.einsum("ij,ij->i", xy[1] - seg_a, d) / np.einsum("ij,ij->i", d, d), 0, 1)
+    gap = float(np.min(np.hypot(*(seg_a + k[:, None] * d - xy[1]).T)))
+    assert gap == pytest.approx(r * (1 / math.cos(math.radians(turn) / 2) - 1), abs=0.02 * r + 0.5)
+    plan = FlightPlan(path=tuple(pts), frames=2 + int(2 * leg / speed), speed_mps=speed)
+    poses = plan.poses()
+    step = np.abs((np.diff([p.heading_deg for p in poses]) + 180) % 360 - 180)
+    assert step.max() <= math.degrees(9.80665 * math.tan(math.radians(30)) / speed) * 1.02 + 2.0
+    assert abs(sum(step) - turn) < 2.5
+    xyp, _ = _plane([(p.lon, p.lat) for p in poses])
+    hops = np.hypot(*np.diff(xyp, axis=0).T)
+    assert np.all(hops <= speed * 1.0005) and np.all(hops >= speed * 0.99)
+
+
+def test_short_legs_turn_tighter_and_straight_paths_are_flown_as_drawn():
+    _, t = _plane()
+    xy = np.array([[0, 0], [300, 0], [300, 300], [600, 300]], np.float64)  # two right angles, 300 m legs
+    pts = list(zip(*t.transform(*xy.T, direction="INVERSE")))
+    fl, _ = _plane(flown_path(pts, 1000.0))  # a 1 km turn does not fit: each arc takes half a leg (150 m)
+    assert np.allclose(fl[0], xy[0], atol=0.01) and np.allclose(fl[-1], xy[-1], atol=0.01)
+    for corner, ends in (([300, 0], ([150, 0], [300, 150])), ([300, 300], ([300, 150], [450, 300]))):
+        assert all(np.hypot(*(fl - e).T).min() < 0.05 for e in ends)  # the arc meets the legs half-way along
+        assert np.hypot(*(fl - corner).T).min() == pytest.approx(150 * (2 ** 0.5 - 1), abs=0.5)
+    assert fl[:, 1].min() >= -1e-6 and fl[:, 1].max() <= 300 + 1e-6
+    line = [(31.30, 30.05), (31.31, 30.05), (31.32, 30.05)]
+    assert flown_path(line, 500.0) == line
+    plan = FlightPlan(path=tuple(line), frames=20)
+    assert len(plan.poses()) == 20 and plan.speed * 19 == pytest.approx(_geodesic_length(line), rel=1e-6)
+    with pytest.raises(FlightError, match="bank_deg"):
+        FlightPlan(path=tuple(line), frames=20, bank_deg=0)
+
+
+def _geodesic_length(pts):
+    from localize.flight import path_length_m
+
+    return path_length_m(pts)
 
 
 def test_frames_show_the_map_at_the_pose(tmp_path):
@@ -125,6 +191,9 @@ def test_cli_flight_errors(tmp_path, run_dus):
     assert code == 2 and "no query maps" in err and len(err.splitlines()) == 1
     code, _, err = run_dus(["fly", "-c", tmp_path / "c", "--frames", "5", "--out-dir", tmp_path / "f"])
     assert code == 2 and "--path" in err
+    code, _, err = run_dus(["fly", "-c", tmp_path / "c", "--random", "--frames", "5", "--bank-deg", "0",
+                            "--out-dir", tmp_path / "f"])
+    assert code == 2 and "--bank-deg" in err and not (tmp_path / "f").exists()
     (tmp_path / "empty").mkdir()
     code, _, err = run_dus(["track", tmp_path / "empty", "-c", tmp_path / "c", "-o", tmp_path / "t.geojson"])
     assert code == 2 and "cameras.csv" in err and len(err.splitlines()) == 1

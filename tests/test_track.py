@@ -187,6 +187,26 @@ def test_lost_frames_search_every_district_in_turn():
     assert tracker._turn(["e", "d", "c", "b", "a"]) == ["e", "d"]  # the votes order what is left
 
 
+def test_hypotheses_at_one_place_are_merged_and_rivals_kept():
+    """Two hypotheses a few metres apart are one place (a frame's best answer fed one, its second
+    the other): merged, so they do not block each other's confirmation as rivals; a look-alike
+    400 m away stays a rival."""
+    from types import SimpleNamespace
+
+    from localize.track import _Filter, _Hypothesis, _merged
+
+    def hyp(x, y, sigma, score, last_s):
+        return _Hypothesis(_Filter(np.array([x, y]), np.zeros(2), sigma, 30.0), score, last_s,
+                           SimpleNamespace(name=f"{x},{y}"))
+
+    a, b, far = hyp(0, 0, 6.0, 2.1, 6.0), hyp(9, -4, 5.0, 1.2, 7.0), hyp(400, 0, 5.0, 0.3, 7.0)
+    kept = _merged([a, b, far])
+    assert kept == [a, far] and a.score == 2.1  # the better one's score: no frame counted twice
+    assert a.last_s == 7.0 and a.last.name == "9,-4"  # its latest answer is the merged one's
+    assert 0 < a.filter.x[0] < 9 and -4 < a.filter.x[1] < 0 and a.filter.sigma_m < 5.0
+    # hypotheses apart by more than their uncertainty stay apart
+    assert len(_merged([hyp(0, 0, 3.0, 2.0, 1.0), hyp(30, 0, 3.0, 1.0, 1.0)])) == 2
+
 
 @pytest.mark.parametrize("step_m, learnt", [(10.0, True), (1.0, False)])
 def test_the_motion_is_calibrated_by_fixes_spread_enough(step_m, learnt):

@@ -39,6 +39,9 @@ from .options import (
               help="Ground speed, m/s [default: the frames spread over the whole path].")
 @click.option("--rate", type=FiniteFloat(min=0, min_open=True), default=1.0, show_default=True,
               help="Frames per second.")
+@click.option("--bank-deg", type=FiniteFloat(1, 75), default=30.0, show_default=True,
+              help="The bank angle of the turns at the path's waypoints, degrees: a coordinated turn of radius "
+                   "v^2 / (g tan(bank)), tighter where a leg is too short for it.")
 @click.option("--no-faults", is_flag=True, help="A perfect flight: no compass, altimeter, tilt, blur or exposure "
               "faults.")
 @click.option("--pitch-deg", type=FiniteFloat(-60, 60), default=0.0, show_default=True,
@@ -57,7 +60,7 @@ from .options import (
 @out_dir_option("Flight folder to write (frames, cameras.csv, poses.geojson, flight.json).")
 @overwrite_option
 @quiet_option
-def fly_cmd(root, path_file, random_path, altitude, fov, size_px, frames, speed, rate, no_faults, pitch_deg,
+def fly_cmd(root, path_file, random_path, altitude, fov, size_px, frames, speed, rate, bank_deg, no_faults, pitch_deg,
             pitch_jitter_deg, distortion, video_path, photos_dir, seed, out_dir, overwrite, quiet):
     """Render a drone flight from the catalog's query maps: frames, the drone's readings, the truth."""
     import numpy as np
@@ -92,7 +95,7 @@ def fly_cmd(root, path_file, random_path, altitude, fov, size_px, frames, speed,
         path = read_path(path_file) if path_file else make_path(maps, np.random.default_rng([seed, 0]), area=area)
         plan = FlightPlan(path=path, frames=frames, speed_mps=speed, rate_hz=rate, camera=camera,
                           faults=Faults.none() if no_faults else Faults(), seed=seed, pitch_deg=pitch_deg,
-                          pitch_jitter_deg=pitch_jitter_deg)
+                          pitch_jitter_deg=pitch_jitter_deg, bank_deg=bank_deg)
         lens = None
         if distortion:
             from localize.lens import Calibration
