@@ -110,6 +110,14 @@ def message_row(got, flight: Path, realtime: bool) -> dict:
                 err, [m for m in msgs[first or 0:] if m.fix_type > 0])])), 3) if len(e) else None}
 
 
+def track_figures(summary: dict) -> dict:
+    """A `dus track` summary's figures for a row: convergence, wrong positions, coverage, district
+    accuracy after convergence, the share of frames with a position and the error's median / p95 / max."""
+    e = summary.get("error_m") or {}
+    return {**{k: summary.get(k) for k in ("converged_at", "wrong", "coverage95", "district_accuracy_after")},
+            **{k: e.get(k) for k in ("tracked_share", "median", "p95", "max")}}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", choices=["naip", "synthetic"], default="naip")
@@ -184,22 +192,15 @@ def main() -> None:
             summary = json.loads(proc.stdout)
             r = {"seed": seed, "frame_rate_hz": rate, "frames": plan.frames, "realtime": args.realtime,
                  "loop": summary["loop"], "received": message_row(rx.got, flight, args.realtime),
-                 "track": {**{k: summary.get(k) for k in ("converged_at", "wrong", "coverage95",
-                                                          "district_accuracy_after")},
-                           "tracked_share": (summary.get("error_m") or {}).get("tracked_share")},
+                 "track": track_figures(summary),
                  "track_median_m": (summary.get("error_m") or {}).get("median"), "wall_s": round(wall, 1)}
             if args.compare_png:
                 png = subprocess.run([*DUS, "track", str(flight), "-c", str(root), "--refine", "--device", args.device,
                                       "-o", str(work / f"track-{name}-png.geojson"), "--overwrite", "-q"],
                                      capture_output=True, text=True)
                 if png.returncode == 0:
-                    ps = json.loads(png.stdout)
-                    e = ps.get("error_m") or {}
-                    r["png_track_median_m"] = e.get("median")
-                    r["png_track"] = {"converged_at": ps.get("converged_at"), "wrong": ps.get("wrong"),
-                                      "coverage95": ps.get("coverage95"), "tracked_share": e.get("tracked_share"),
-                                      "district_accuracy_after": ps.get("district_accuracy_after"),
-                                      **{k: e.get(k) for k in ("median", "p95", "max")}}
+                    r["png_track"] = track_figures(json.loads(png.stdout))
+                    r["png_track_median_m"] = r["png_track"]["median"]
             rows.append(r)
             print(json.dumps(r), flush=True)
     print(json.dumps({"data": args.data, "seeds": args.seeds, "rates": args.rates, "seconds": seconds,
