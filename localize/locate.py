@@ -28,11 +28,13 @@ from .errors import StoreError
 from .featurestore import FeatureStore
 from .queries import QueryImage
 from .search import (
+    INLAND_CELLS,
     Candidate,
     DistrictSearch,
     SearchOptions,
     check_searchable,
     upper_left,
+    window_inland,
     window_inside,
 )
 from .views import Pose, search_poses
@@ -146,13 +148,11 @@ class Locator:
                 return name
         return None
 
-    def inland(self, c: Candidate, cells: int = 3) -> bool:
+    def inland(self, c: Candidate, cells: int = INLAND_CELLS) -> bool:
         """Whether the candidate's window could move ``cells`` refinement cells any way and still
         lie on its map: an answer on the edge of where windows fit may be the best of what the
         map holds for a place beyond it."""
-        st = self.stores[c.district]
-        d = cells * st.reference.cell_px
-        return all(window_inside(st, c.col + a, c.row + b) for a, b in ((-d, 0), (d, 0), (0, -d), (0, d)))
+        return window_inland(self.stores[c.district], c.col, c.row, cells)
 
     def near(self, image: np.ndarray, gsd_m: float, heading_deg: float, district: str, lon: float, lat: float,
              radius_m: float) -> Candidate | None:

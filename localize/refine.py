@@ -177,11 +177,13 @@ class ReferenceMap:
 
     @torch.no_grad()
     def search(self, query: torch.Tensor, col: float, row: float, margin_px: float,
-               kernels: dict | None = None) -> Match | None:
+               kernels: dict | None = None, weight: torch.Tensor | None = None) -> Match | None:
         """Find the encoded query map (dims, h, w) within ``margin_px`` map px of the window at
         upper-left (``col``, ``row``) map px; None if no offset fits inside the map. ``kernels``:
-        see :func:`correlate`."""
+        see :func:`correlate`; ``weight`` (h, w): each query cell's weight (0 for one off the
+        frame, :func:`localize.views.shifted_view`), the cosine averaged over the rest."""
         h, w = query.shape[1:]
+        query, count = _weighted(query, weight)
         m = max(1, int(np.ceil(margin_px / self.cell_px)))
         r0, c0 = int(round(row / self.cell_px)) - m, int(round(col / self.cell_px)) - m
         a0, b0 = max(r0, 0), max(c0, 0)
@@ -189,7 +191,7 @@ class ReferenceMap:
         if a1 - a0 < h or b1 - b0 < w:
             return None
         region = torch.from_numpy(self.cells[:, a0:a1, b0:b1].astype(np.float32))
-        s = correlate(region, query, kernels) / (h * w)
+        s = correlate(region, query, kernels) / count
         share = window_sums(self.valid[a0:a1, b0:b1].astype(np.float64), h, w) / (h * w)
         s = np.where(share >= MIN_VALID, s, -np.inf)
         if not np.isfinite(s).any():
@@ -202,6 +204,13 @@ class ReferenceMap:
         margin = float(p.value - rivals.max()) if np.isfinite(rivals.max()) else 0.0
         return Match(col=(b0 + p.col) * self.cell_px, row=(a0 + p.row) * self.cell_px, peak=p.value,
                      margin=margin, border=p.border)
+
+
+def _weighted(query: torch.Tensor, weight: torch.Tensor | None) -> tuple[torch.Tensor, float]:
+    """The query's cells times their weights, and the weights' sum (every cell's 1 without)."""
+    if weight is None:
+        return query, float(query.shape[1] * query.shape[2])
+    return query * weight, max(float(weight.sum()), 1.0)
 
 
 def check_fine_scale(fine_scale: float) -> float:
@@ -227,11 +236,12 @@ def fine_tap(fine_scale: float, taps: tuple[str, ...] | None = None) -> str:
 
 @torch.no_grad()
 def fine_search(backbone, ref, query: torch.Tensor, col: float, row: float, scale: float,
-                margin_px: float, tap: str) -> Match | None:
+                margin_px: float, tap: str, weight: torch.Tensor | None = None) -> Match | None:
     """The fine stage: the query's ``tap`` map (C, h, w), L2-normalised per cell, slid over the
     reference map's own ``tap`` features within ``margin_px`` of the window at upper-left (col,
     row) map px; ``ref`` is the :class:`geotiles.maps.DistrictMap`, read at ``scale`` network px
-    per map px (as the query was). None when the search reaches past the map."""
+    per map px (as the query was); ``weight`` as :meth:`ReferenceMap.search` takes it. None when
+    the search reaches past the map."""
     from rasterio.windows import Window
 
     stride = TAP_STRIDE[tap]
@@ -245,5 +255,6 @@ def fine_search(backbone, ref, query: torch.Tensor, col: float, row: float, scal
         return None
     f = backbone.features(torch.from_numpy(rgb)[None], tap)[0]
     f = f / f.norm(dim=0, keepdim=True).clamp_min(1e-6)
-    p = find_peak(correlate(f, query) / (h * w))
+    query, count = _weighted(query, weight)
+    p = find_peak(correlate(f, query) / count)
     return Match(col=c0 + p.col * cell, row=r0 + p.row * cell, peak=p.value, margin=0.0, border=p.border)

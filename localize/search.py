@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 
+import cv2
 import numpy as np
 import torch
 
@@ -38,7 +39,7 @@ from .featurestore import FeatureStore
 from .refine import check_fine_scale, fine_search, fine_tap, parabola_offset
 from .registry import FINE_ROLE, REFINE_ROLE
 from .structure import CELLS_PER_WINDOW, query_template
-from .views import Pose, covers, to_network
+from .views import Pose, covers, share_on_image, shifted_view, to_network
 
 #: Weights of the retrieval cosine and of the structure correlation in a candidate's support
 #: (beside its peak margin).
@@ -56,6 +57,18 @@ TURN_FIT_PX = 3.0
 #: 3 for 92.5%, the best 12 for all; keeping 3 lost 2.5 points within 100 m, keeping 6 none).
 PRUNE_MIN_POSES = 12
 PRUNE_KEEP = 6
+#: Refinement cells an answer's window must be able to move any way and stay on its map
+#: (:func:`window_inland`): one on the edge of where windows fit may be the best of what the map
+#: holds for a place beyond it.
+INLAND_CELLS = 3
+#: A window cut off the frame's centre (:meth:`DistrictSearch.shifted`) must lie on the frame by
+#: at least this share; its cells off the frame (eroded by :data:`OFF_FRAME_PX` network px, what
+#: their receptive fields reach) weigh nothing.
+MIN_ON_FRAME = 0.85
+OFF_FRAME_PX = 8
+#: Refined candidates on the edge of where windows fit that are searched again with a shifted
+#: window (the most supported first).
+EDGE_TRIES = 3
 #: Forward passes at once (bounds memory when many poses are tried).
 BATCH = 8
 #: The fine stage's scale (times the store's network scale) when several poses are searched: a
@@ -136,6 +149,9 @@ class Candidate:
     district_probability: float | None = None
     retrieved_lon: float | None = None  # the retrieval's own answer, before refinement
     retrieved_lat: float | None = None
+    #: the matched window's centre from the image's (map px, right and down), when the window was
+    #: cut off the image's centre (:meth:`DistrictSearch.shifted`); its position is the image's centre
+    offset_px: tuple[float, float] | None = None
     _view: int = field(default=0, repr=False)
 
     def to_dict(self) -> dict:
@@ -164,6 +180,37 @@ def window_inside(st: FeatureStore, col: float, row: float) -> bool:
     if i0 < 0 or j0 < 0 or i1 > ref.shape[0] or j1 > ref.shape[1]:
         return False
     return float(ref.valid[i0:i1, j0:j1].mean()) >= 0.95
+
+
+def window_inland(st: FeatureStore, col: float, row: float, cells: int = INLAND_CELLS) -> bool:
+    """Whether the window at upper-left (col, row) map px could move ``cells`` refinement cells any
+    way and still lie on the store's valid reference cells."""
+    d = cells * st.reference.cell_px
+    return all(window_inside(st, col + a, row + b) for a, b in ((-d, 0), (d, 0), (0, -d), (0, d)))
+
+
+def inward(st: FeatureStore, col: float, row: float, reach_px: float) -> tuple[float, float] | None:
+    """The shortest move (map px, right and down) of at most ``reach_px`` that takes the window at
+    upper-left (col, row) inland (:func:`window_inland`), in steps of a refinement cell and 16
+    directions; (0, 0) when it is inland, None when no such move reaches it."""
+    step = st.reference.cell_px
+    if window_inland(st, col, row):
+        return 0.0, 0.0
+    for k in range(1, int(reach_px / step) + 1):
+        for a in np.arange(16) * (math.pi / 8):
+            dc, dr = k * step * math.cos(a), k * step * math.sin(a)
+            if window_inland(st, col + dc, row + dr):
+                return float(dc), float(dr)
+    return None
+
+
+def _cell_weights(on_image: np.ndarray, shape: tuple[int, int]) -> torch.Tensor:
+    """1 for a view's cells (h, w) that lie wholly on the image (its mask eroded by OFF_FRAME_PX),
+    else 0."""
+    k = 2 * OFF_FRAME_PX + 1
+    on = cv2.erode(on_image.astype(np.uint8), np.ones((k, k), np.uint8), borderType=cv2.BORDER_REPLICATE)
+    share = cv2.resize(on.astype(np.float32), (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
+    return torch.from_numpy((share >= 0.999).astype(np.float32))
 
 
 def _tensor(views: np.ndarray) -> torch.Tensor:
@@ -268,11 +315,15 @@ class DistrictSearch:
             qcells = self.query_cells(feats)
             for c in cands:
                 self.refine(c, qcells)
+            shifted = self.edges(cands)
             found = [c for c in cands if c.refined]
             if found:
                 best = max(found, key=lambda c: c.support)
-                self.residuals(best)
-                self.fine(best, feats)
+                if best.offset_px is None:
+                    self.residuals(best)
+                own = shifted.get(id(best), feats)
+                self.fine(best, own[self.fine_tap][0 if id(best) in shifted else best._view]
+                          if self.fine_tap in own else None)
         return cands
 
     def candidates(self, feats: dict[str, torch.Tensor]) -> list[Candidate]:
@@ -297,23 +348,110 @@ class DistrictSearch:
         # never narrower than a retrieval candidate's search: the margin (and so the confidence)
         # needs rivals beyond the peak's own cells to mean what it means there
         search_px = max(radius_m / st.gsd_m, 2 * st.meta.stride_px)
-        feats = self.features(self.views(self.poses), self.taps[1:])
         col, row = upper_left(st, lon, lat)
+        shift, weight = None, None
+        if not window_inland(st, col, row):  # the window about the prediction reaches past the map
+            shift = self._inward_shift(self.poses[0], col, row, search_px)
+            if shift is None:
+                return None
+            view, on = self.shifted_view(self.poses[0], shift)
+            feats = self.features(view[None], self.taps[1:])
+            col, row = col + shift[0], row + shift[1]
+        else:
+            feats = self.features(self.views(self.poses), self.taps[1:])
         x, y = st.georef.window_centre(col, row, st.grid.window_px)
         c = Candidate(st.district, float(x), float(y), float(lon), float(lat), col, row, self.poses[0].heading_deg,
-                      0.0, 1, False, retrieved_lon=float(lon), retrieved_lat=float(lat))
+                      0.0, 1, False, retrieved_lon=float(lon), retrieved_lat=float(lat), offset_px=shift)
         qcells = self.query_cells(feats)[0]
-        self.refine(c, [qcells], search_px)
+        if shift is not None:
+            weight = _cell_weights(on, tuple(qcells.shape[1:]))
+        self.refine(c, [qcells], search_px, weight)
         if not c.refined:
             return None
         pose = (c.heading_deg, c.scale)
-        self.turn(c, qcells)
+        self.turn(c, qcells, weight)
         # a small residual leaves the fine stage's view as it is (no second forward pass)
         small = abs((c.heading_deg - pose[0] + 180) % 360 - 180) < 2 and abs(c.scale / pose[1] - 1) < 0.02
-        self.fine(c, feats, reuse=small)
+        self.fine(c, feats[self.fine_tap][0] if self.fine_tap in feats else None, reuse=small)
         return c
 
-    def turn(self, best: Candidate, qcells: torch.Tensor) -> bool:
+    def shifted_view(self, pose: Pose, shift_px: tuple[float, float], size: int | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """The query at ``pose`` as the store's window about a point ``shift_px`` map px (right,
+        down) from the image's centre, and its pixels on the image (:func:`localize.views.shifted_view`)."""
+        return shifted_view(self.image, self.gsd_m * pose.scale, self.store, pose.heading_deg, shift_px, size)
+
+    def farthest_shift(self, pose: Pose, direction: tuple[float, float]) -> float:
+        """How far (map px, in refinement cells) the window can be cut from the image's centre along
+        the unit ``direction`` and still lie on the image by :data:`MIN_ON_FRAME`."""
+        st, step, far = self.store, self.store.reference.cell_px, 0.0
+        for k in range(1, int(st.grid.window_px / 2 / step) + 1):
+            shift = (k * step * direction[0], k * step * direction[1])
+            if share_on_image(self.image.shape, self.gsd_m * pose.scale, st, pose.heading_deg, shift) < MIN_ON_FRAME:
+                break
+            far = k * step
+        return far
+
+    def _inward_shift(self, pose: Pose, col: float, row: float, slack_px: float) -> tuple[float, float] | None:
+        """The shift (map px) that takes the window at upper-left (col, row) inland with ``slack_px``
+        to spare, as far as the frame allows; None when the frame cannot reach inland."""
+        move = inward(self.store, col, row, self.store.grid.window_px / 2)
+        if move is None:
+            return None
+        need = math.hypot(*move)
+        n = (move[0] / need, move[1] / need)
+        far = self.farthest_shift(pose, n)
+        if far < need:
+            return None
+        s = min(need + slack_px, far)
+        return s * n[0], s * n[1]
+
+    def edges(self, cands: list[Candidate]) -> dict[int, dict[str, torch.Tensor]]:
+        """Refined candidates on the edge of where windows fit (the :data:`EDGE_TRIES` best supported)
+        searched again with the window cut inwards off the image's centre, as far as the frame
+        allows (:meth:`shifted`): the place may lie beyond the edge, where no window about the
+        image's centre fits. Returns the maps of the views that found them, by candidate id."""
+        st = self.store
+        edge = sorted((c for c in cands if c.refined and not window_inland(st, c.col, c.row)),
+                      key=lambda c: -c.support)[:EDGE_TRIES]
+        out = {}
+        for c in edge:
+            move = inward(st, c.col, c.row, st.grid.window_px / 4)
+            if move is None:
+                continue
+            need = math.hypot(*move)
+            n = (move[0] / need, move[1] / need)
+            pose = self.poses[c._view]
+            far = self.farthest_shift(pose, n)
+            if far < need:
+                continue
+            # the place lies up to ``far`` beyond the edge: its shifted window between here and ``far`` in
+            half = far / 2
+            feats = self.shifted(c, (far * n[0], far * n[1]), c.col + half * n[0], c.row + half * n[1],
+                                 half + self.search_px)
+            if feats is not None:
+                out[id(c)] = feats
+        return out
+
+    def shifted(self, c: Candidate, shift_px: tuple[float, float], col: float, row: float,
+                margin_px: float) -> dict[str, torch.Tensor] | None:
+        """Search for candidate ``c`` again with the window cut ``shift_px`` map px from the image's
+        centre (at its pose), within ``margin_px`` of the window at upper-left (col, row); the cells
+        off the frame weigh nothing. When found (not on the search's edge) ``c`` moves there, the
+        shift recorded as its ``offset_px``, and the view's maps are returned; else None."""
+        view, on = self.shifted_view(self.poses[c._view], shift_px)
+        feats = self.features(view[None], self.taps[1:])
+        q = self.store.refine_codec.encode(feats[self.refine_tap][0])
+        m = self.store.reference.search(q, col, row, margin_px, weight=_cell_weights(on, tuple(q.shape[1:])))
+        if m is None or m.border:
+            return None
+        c.offset_px = (float(shift_px[0]), float(shift_px[1]))
+        c.peak, c.refined = m.peak, True
+        self.place(c, m.col, m.row)
+        self._support(c, m.margin)
+        return feats
+
+    def turn(self, best: Candidate, qcells: torch.Tensor, weight: torch.Tensor | None = None) -> bool:
         """Heading and scale residuals of a refined candidate from its query's four quadrants:
         each is searched close around where it should lie, and the rotation and scale that best
         map the quadrants' expected centres onto where they fit (least squares about the
@@ -324,8 +462,11 @@ class DistrictSearch:
         h2, w2 = h // 2, w // 2
         expected, found = [], []
         for i0, j0 in ((0, 0), (0, w - w2), (h - h2, 0), (h - h2, w - w2)):
+            wq = None if weight is None else weight[i0:i0 + h2, j0:j0 + w2]
+            if wq is not None and float(wq.mean()) < MIN_ON_FRAME:
+                return False  # a quadrant mostly off the frame
             m = ref.search(qcells[:, i0:i0 + h2, j0:j0 + w2], best.col + j0 * ref.cell_px,
-                           best.row + i0 * ref.cell_px, QUADRANT_SEARCH_PX)
+                           best.row + i0 * ref.cell_px, QUADRANT_SEARCH_PX, weight=wq)
             if m is None or m.border:
                 return False
             centre = np.array([j0 + w2 / 2, i0 + h2 / 2]) * ref.cell_px
@@ -345,12 +486,12 @@ class DistrictSearch:
         best.scale = float(best.scale * stretch)
         return True
 
-    def fine(self, best: Candidate, feats: dict[str, torch.Tensor], reuse: bool = False) -> None:
+    def fine(self, best: Candidate, own: torch.Tensor | None = None, reuse: bool = False) -> None:
         """Metres: the best candidate's position from :attr:`fine_tap` maps of the query at its
-        (estimated) pose and of the store's reference map read around it at :attr:`fine_scale`,
-        within two refinement cells (skipped when the map is gone). ``feats``: the poses' own
-        maps, used at scale 1 when the pose is unchanged (or ``reuse``); at any other scale the
-        query is read again at that scale (one more forward pass)."""
+        (estimated) pose (and offset) and of the store's reference map read around it at
+        :attr:`fine_scale`, within two refinement cells (skipped when the map is gone). ``own``:
+        the query's map at the candidate's view, used at scale 1 when the pose is unchanged (or
+        ``reuse``); else the query is read again (one more forward pass)."""
         ref = self.reference_map if self.options.fine else None
         if ref is None:
             return
@@ -359,13 +500,20 @@ class DistrictSearch:
         if not self.fits(pose):
             pose = self.poses[best._view]
         size = int(round(g.input_px * self.fine_scale))
-        if self.fine_scale == 1 and (reuse or pose == self.poses[best._view]):
-            q = feats[tap][best._view]
+        weight = None
+        if best.offset_px is not None:
+            view, on = self.shifted_view(pose, best.offset_px, size)
         else:
-            q = self.features(self.views([pose], size), (tap,))[tap][0]
+            view = None
+        if own is not None and self.fine_scale == 1 and (reuse or pose == self.poses[best._view]):
+            q = own
+        else:
+            q = self.features(view[None] if view is not None else self.views([pose], size), (tap,))[tap][0]
+        if best.offset_px is not None:
+            weight = _cell_weights(on, tuple(q.shape[1:]))
         q = q / q.norm(dim=0, keepdim=True).clamp_min(1e-6)
         m = fine_search(self.backbone, ref, q, best.col, best.row, g.scale * size / g.input_px,
-                        2 * self.store.reference.cell_px, tap)
+                        2 * self.store.reference.cell_px, tap, weight)
         if m is not None and not m.border:
             self.place(best, m.col, m.row)
 
@@ -429,31 +577,42 @@ class DistrictSearch:
                 if abs((q.heading_deg - p.heading_deg + 180) % 360 - 180) <= 1.01 * hs
                 and abs(q.scale - p.scale) <= 1.01 * ss]
 
-    def refine(self, c: Candidate, qcells: list[torch.Tensor], search_px: float | None = None) -> None:
+    def refine(self, c: Candidate, qcells: list[torch.Tensor], search_px: float | None = None,
+               weight: torch.Tensor | None = None) -> None:
         """Search the candidate's neighbourhood (``search_px`` map px around it [default: the
-        search's]) with the query at its pose and the poses next to it; move it to the highest
-        peak that is not on the edge of its search, and take that pose's heading and scale."""
+        search's]) with the query at its pose and the poses next to it (``weight``: its cells'
+        weights, see :meth:`localize.refine.ReferenceMap.search`); move it to the highest peak
+        that is not on the edge of its search, and take that pose's heading and scale."""
         best, view = None, 0
         margin = self.search_px if search_px is None else search_px
         for v in self._near_poses(c._view):
-            m = self.store.reference.search(qcells[v], c.col, c.row, margin, self._kernels.setdefault(v, {}))
+            kernels = self._kernels.setdefault(v, {}) if weight is None else None
+            m = self.store.reference.search(qcells[v], c.col, c.row, margin, kernels, weight)
             if m is not None and not m.border and (best is None or m.peak > best.peak):
                 best, view = m, v
         if best is not None:
             c._view, c.heading_deg, c.scale = view, self.poses[view].heading_deg, self.poses[view].scale
             c.peak, c.refined = best.peak, True
             self.place(c, best.col, best.row)
-            c.support, c.confidence = best.margin + self.options.score_weight * c.score, confidence(best.margin)
             if self._structure:
                 c.structure = self._structure_at(c)
-                c.support += self.options.structure_weight * (c.structure or 0.0)
+            self._support(c, best.margin)
+
+    def _support(self, c: Candidate, margin: float) -> None:
+        """A refined candidate's support (its peak's margin, plus a little of its retrieval score and
+        structure correlation) and confidence (from the margin)."""
+        c.support, c.confidence = margin + self.options.score_weight * c.score, confidence(margin)
+        if self._structure:
+            c.support += self.options.structure_weight * (c.structure or 0.0)
 
     def place(self, c: Candidate, col: float, row: float) -> None:
-        """Move a candidate's window to upper-left (col, row) map px."""
+        """Move a candidate's window to upper-left (col, row) map px; its position is the window's
+        centre less the candidate's ``offset_px``, the image's centre."""
         st, g = self.store, self.store.grid
         c.col, c.row = col, row
-        x, y = st.georef.window_centre(col, row, g.window_px)
-        lon, lat = st.georef.lonlat(col + g.window_px / 2, row + g.window_px / 2)
+        dc, dr = c.offset_px or (0.0, 0.0)
+        x, y = st.georef.window_centre(col - dc, row - dr, g.window_px)
+        lon, lat = st.georef.lonlat(col - dc + g.window_px / 2, row - dr + g.window_px / 2)
         c.x, c.y, c.lon, c.lat = float(x), float(y), float(lon), float(lat)
 
     def residuals(self, best: Candidate) -> None:

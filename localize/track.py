@@ -538,7 +538,10 @@ class Tracker:
         covers it, else the track coasts ("coast"); returns (mode, fix, answer)."""
         opt = self.opt
         lon, lat = self._lonlat(self.track.x[:2])
-        district = self.loc.covering(lon, lat)
+        # no window about the prediction on any map: one cut off the frame's centre may still fit
+        # (:meth:`localize.search.DistrictSearch.near`), on the map that holds the prediction
+        edge = (district := self.loc.covering(lon, lat)) is None
+        district = district or self._inside(lon, lat)
         if district is None:
             return "coast", False, None
         radius = min(3 * self.track.sigma_m + 10.0, opt.max_search_m)
@@ -549,6 +552,8 @@ class Tracker:
                 answer = self.loc.near(image, gsd_m * self.altitude_scale, h, district, lon, lat, radius)
             except QueryError as exc:  # the image cannot hold the store's window at this heading
                 self.refusals[str(exc)] += 1
+        if edge and answer is None:  # nothing of the frame fits the map there
+            return "coast", False, None
         if self._counts(answer, opt.fix_confidence):
             z = self._xy(answer.lon, answer.lat)
             sigma = self.answer_sigma_m(answer)

@@ -87,25 +87,75 @@ def to_network(image: np.ndarray, gsd_m: float, store: Windowed, heading_deg: fl
     about its exact centre (bilinear, sub-pixel); a north-up image whose centred window falls
     on whole pixels is cut and resized directly, with no interpolation beyond the area average.
     """
+    _check(image, gsd_m)
+    g = store.grid
+    size = size or g.input_px
+    h, w = image.shape[:2]
+    if not covers(image, gsd_m, store, heading_deg):
+        side_m = north_up_side_m(image, gsd_m, heading_deg)
+        raise QueryError(f"the query covers {side_m:.0f} m, the store's windows {g.window_px * store.gsd_m:.0f} m: "
+                         "use a store built with a smaller --window, or a wider image")
+    if not heading_deg:
+        c = int(round(g.window_px * store.gsd_m / gsd_m))  # query px the window spans
+        if c <= min(h, w) and (h - c) % 2 == 0 and (w - c) % 2 == 0:
+            r0, c0 = (h - c) // 2, (w - c) // 2
+            return cv2.resize(image[r0:r0 + c, c0:c0 + c], (size, size), interpolation=cv2.INTER_AREA)
+    image, m = _affine(image, gsd_m, store, heading_deg, size, (0.0, 0.0))
+    return cv2.warpAffine(image, m, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REFLECT)
+
+
+def shifted_view(image: np.ndarray, gsd_m: float, store: Windowed, heading_deg: float | None,
+                 shift_px: tuple[float, float], size: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The store's north-up window cut about a point ``shift_px`` map px (right, down) from the
+    image's centre, as :func:`to_network` cuts it about the centre: (view (size, size, 3) uint8,
+    on_image (size, size) bool, the view's pixels that lie on the image; the rest reflect it).
+
+    Where the window about a frame's centre would reach past the map's edge, a window shifted
+    inwards still lies on it, and on most of the frame.
+    """
+    _check(image, gsd_m)
+    size = size or store.grid.input_px
+    h, w = image.shape[:2]
+    small, m = _affine(image, gsd_m, store, heading_deg, size, shift_px)
+    view = cv2.warpAffine(small, m, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REFLECT)
+    ones = np.ones(small.shape[:2], np.uint8)
+    on = cv2.warpAffine(ones, m, (size, size), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return view, on.astype(bool)
+
+
+def share_on_image(shape: tuple[int, ...], gsd_m: float, store: Windowed, heading_deg: float | None,
+                   shift_px: tuple[float, float], samples: int = 24) -> float:
+    """The share of the window that :func:`shifted_view` cuts from an image of ``shape`` (H, W, ...)
+    that lies on the image (from ``samples`` squared points spread over it)."""
+    h, w = shape[:2]
+    a = math.radians(heading_deg or 0.0)
+    k = store.gsd_m / gsd_m  # image px per map px
+    u = (np.arange(samples) + 0.5) / samples * store.grid.window_px - store.grid.window_px / 2
+    du, dv = np.meshgrid(u + shift_px[0], u + shift_px[1])
+    # a north-up offset turns by the heading into the image (as in _affine)
+    x = (w - 1) / 2 + k * (math.cos(a) * du + math.sin(a) * dv)
+    y = (h - 1) / 2 + k * (-math.sin(a) * du + math.cos(a) * dv)
+    return float(np.mean((x >= -0.5) & (x <= w - 0.5) & (y >= -0.5) & (y <= h - 0.5)))
+
+
+def _check(image: np.ndarray, gsd_m: float) -> None:
     if image.ndim != 3 or image.shape[2] != 3:
         raise QueryError(f"query images must be RGB (H, W, 3), got shape {image.shape}")
     if not gsd_m > 0 or not math.isfinite(gsd_m):
         raise QueryError(f"ground sampling distance must be a positive number of metres, got {gsd_m}")
+
+
+def _affine(image: np.ndarray, gsd_m: float, store: Windowed, heading_deg: float | None, size: int,
+            shift_px: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """The image area-averaged towards the network scale, and the inverse map (2, 3) from network
+    px (cv2 centres) to its px of the window about the point ``shift_px`` map px from its centre."""
     g = store.grid
-    size = size or g.input_px
-    need_m = g.window_px * store.gsd_m
     h, w = image.shape[:2]
     a = math.radians(heading_deg or 0.0)
-    if not covers(image, gsd_m, store, heading_deg):
-        side_m = north_up_side_m(image, gsd_m, heading_deg)
-        raise QueryError(f"the query covers {side_m:.0f} m, the store's windows {need_m:.0f} m: "
-                         "use a store built with a smaller --window, or a wider image")
-    crop = need_m / gsd_m  # query px the window spans
-    if not heading_deg:
-        c = int(round(crop))
-        if c <= min(h, w) and (h - c) % 2 == 0 and (w - c) % 2 == 0:
-            r0, c0 = (h - c) // 2, (w - c) // 2
-            return cv2.resize(image[r0:r0 + c, c0:c0 + c], (size, size), interpolation=cv2.INTER_AREA)
+    crop = g.window_px * store.gsd_m / gsd_m  # query px the window spans
     f = size / crop  # network px per query px
     if f < 1:
         nw, nh = max(1, round(w * f)), max(1, round(h * f))
@@ -115,11 +165,12 @@ def to_network(image: np.ndarray, gsd_m: float, store: Windowed, heading_deg: fl
         h, w = nh, nw
     else:
         kx = ky = 1 / f
-    # network px (cv2 centres) -> image px: the image shows north-up ground turned anticlockwise by
-    # the heading, so a north-up offset turns by the heading into the image
+    # network px -> image px: the image shows north-up ground turned anticlockwise by the heading,
+    # so a north-up offset turns by the heading into the image
     cos, sin = math.cos(a), math.sin(a)
     m = np.array([[kx * cos, kx * sin, 0.0], [-ky * sin, ky * cos, 0.0]])
     cout = (size - 1) / 2
-    m[:, 2] = [(w - 1) / 2 - (m[0, 0] + m[0, 1]) * cout, (h - 1) / 2 - (m[1, 0] + m[1, 1]) * cout]
-    return cv2.warpAffine(image, m, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                          borderMode=cv2.BORDER_REFLECT)
+    du, dv = (v * size / g.window_px for v in shift_px)  # the window's centre, network px from the image's
+    m[:, 2] = [(w - 1) / 2 - (m[0, 0] + m[0, 1]) * cout + m[0, 0] * du + m[0, 1] * dv,
+               (h - 1) / 2 - (m[1, 0] + m[1, 1]) * cout + m[1, 0] * du + m[1, 1] * dv]
+    return image, m
