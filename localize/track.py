@@ -98,6 +98,11 @@ class TrackOptions:
         the motion's own error grows as a random walk).
     max_search_m:
         The widest search around a prediction (m).
+    near_turn_deg, near_turn_fixes:
+        Until the compass bias has been learnt from ``near_turn_fixes`` fixes (and while a track
+        is on probation), a search around the prediction whose answer is too unsure for a fix is
+        tried again at the heading turned ``near_turn_deg`` either way (0: never); the most
+        confident answer is kept.
     max_misses:
         Frames in a row without a fix before the track is lost (it coasts on the motion until
         then).
@@ -149,6 +154,8 @@ class TrackOptions:
     shared_sigma_m: float = 6.0
     drift_deg: float = 5.0
     max_search_m: float = 150.0
+    near_turn_deg: float = 4.0
+    near_turn_fixes: int = 5
     max_misses: int = 30
     max_contradictions: int = 3
     candidates: int = 3
@@ -313,6 +320,7 @@ class Tracker:
         self.track: _Filter | None = None
         self.hypotheses: list[_Hypothesis] = []
         self.compass_bias = 0.0  # degrees: compass reading minus the estimated heading
+        self.heading_fixes = 0  # fixes the compass bias was learnt from
         self.altitude_scale = 1.0  # the true GSD over the altimeter's
         self.last_time: float | None = None
         self.misses = self.contradictions = 0
@@ -547,11 +555,22 @@ class Tracker:
         radius = min(3 * self.track.sigma_m + 10.0, opt.max_search_m)
         answer, fix = None, False
         if heading_deg is not None:  # the near search turns the image by its heading: none, no search
-            h = (heading_deg - self.compass_bias) % 360.0
-            try:
-                answer = self.loc.near(image, gsd_m * self.altitude_scale, h, district, lon, lat, radius)
-            except QueryError as exc:  # the image cannot hold the store's window at this heading
-                self.refusals[str(exc)] += 1
+            h = heading_deg - self.compass_bias
+            # before the compass bias is learnt (a new track on probation, the first fixes) an
+            # answer too unsure for a fix may come from a heading a few degrees off: the turns
+            # either side are tried too (later they would only add chances of a wrong fix)
+            unsure = self.probation or self.heading_fixes < opt.near_turn_fixes
+            for turn in (0.0, -opt.near_turn_deg, opt.near_turn_deg):
+                if turn and (not unsure or not opt.near_turn_deg or self._counts(answer, opt.fix_confidence)):
+                    break
+                try:
+                    a = self.loc.near(image, gsd_m * self.altitude_scale, (h + turn) % 360.0, district, lon, lat,
+                                      radius)
+                except QueryError as exc:  # the image cannot hold the store's window at this heading
+                    self.refusals[str(exc)] += 1
+                    continue
+                if a is not None and (answer is None or (a.confidence or 0.0) > (answer.confidence or 0.0)):
+                    answer = a
         if edge and answer is None:  # nothing of the frame fits the map there
             return "coast", False, None
         if self._counts(answer, opt.fix_confidence):
@@ -682,6 +701,7 @@ class Tracker:
         if heading_deg is not None and answer.heading_deg is not None:
             bias = (heading_deg - answer.heading_deg + 180) % 360 - 180
             self.compass_bias += 0.3 * ((bias - self.compass_bias + 180) % 360 - 180)
+            self.heading_fixes += 1
         if answer.scale and math.isfinite(answer.scale):
             # the answer's scale is relative to the GSD it was searched at (already corrected)
             self.altitude_scale = float(np.clip(self.altitude_scale * answer.scale ** 0.5, 0.8, 1.25))

@@ -88,3 +88,29 @@ def test_a_frame_over_the_edge_is_found_with_a_shifted_window(edge_store, heliop
         # a frame centred farther out than the frame can reach: the tracker's step finds nothing there
         image, gsd, (lon, lat) = _frame(heliopolis, CUT + 40, 400)
         assert loc.near(image, gsd, 0.0, st.district, lon, lat, 20.0) is None
+
+
+def test_a_new_track_searches_either_side_of_an_unlearnt_compass(edge_store, heliopolis, vgg):
+    """A track on probation whose compass reads 11 degrees off (its bias not learnt yet): the search
+    around its prediction at the compass heading is too unsure for a fix, the one 4 degrees
+    nearer the truth is not; once the bias has been learnt, no such second search is made."""
+    from localize.track import Tracker, TrackOptions, _Filter
+
+    image, gsd, (lon, lat) = _frame(heliopolis, CUT + 260, 380)
+    with FeatureStore(edge_store) as st, Locator([st], vgg, refine=True) as loc:
+        def tracker(**options) -> Tracker:
+            t = Tracker(loc, TrackOptions(**options))
+            t.track = _Filter(t._xy(lon, lat) + [6.0, -4.0], np.zeros(2), 5.0, 1.0)
+            t.probation, t.last_time = 2, 0.0
+            return t
+
+        plain = tracker(near_turn_deg=0.0)
+        _, fix, answer = plain._tracking_step(image, gsd, 11.0, 1.0)
+        assert not fix and (answer is None or answer.confidence < 0.45)
+        turned = tracker()
+        _, fix, answer = turned._tracking_step(image, gsd, 11.0, 1.0)
+        assert fix and geodesic_m(lon, lat, answer.lon, answer.lat) < 6
+        learnt = tracker()
+        learnt.probation, learnt.heading_fixes = 0, 5
+        _, fix, _ = learnt._tracking_step(image, gsd, 11.0, 1.0)
+        assert not fix
