@@ -13,7 +13,9 @@ store, and runs the search in public steps, each a method:
    highest peaks of the query's field correlated over the whole map (:mod:`localize.structure`).
 3. :meth:`~DistrictSearch.refine`: each candidate's cells searched over the store's reference
    cells within a margin around it (:mod:`localize.refine`); its *support* is the peak's margin
-   over its rivals plus a little of the retrieval score and of the structure correlation.
+   over its rivals plus a little of the retrieval score and of the structure correlation. The
+   best candidates on the edge of where windows fit (the image over the map's edge) are searched
+   again with the window cut inwards off the image's centre (:meth:`~DistrictSearch.edges`).
 4. :meth:`~DistrictSearch.residuals`: the best one's heading and scale left over by the pose grid;
    :meth:`~DistrictSearch.fine`: its position finished by the fine stage.
 
@@ -341,7 +343,10 @@ class DistrictSearch:
         """The tracker's step: the image at its one pose, its refinement cells searched within
         ``radius_m`` of a predicted position (lon, lat), with no retrieval (one forward pass). The
         heading and scale left over are estimated from where the query's four quadrants fit
-        (:meth:`turn`). None when nothing is found inside the search."""
+        (:meth:`turn`). Where the window about the prediction reaches past the map, the window is
+        cut inwards off the image's centre (:meth:`shifted_view`) to lie inland by the search's
+        radius, as far as the image holds it. None when nothing is found inside the search, or no
+        window the image holds fits the map there."""
         if not self.options.refine:
             raise QueryError("tracking near a predicted position needs refinement (a backbone with a refine role)")
         st = self.store

@@ -24,9 +24,11 @@ velocity.
   and is dropped by a confident answer outside its gate or more searches than that without
   a fix.
   A look-alike that does not move with the drone never gathers the score.
-* **Tracking**: the track predicts where the drone is; if a district's store holds the window
-  about that position, the frame is searched only there, within three standard deviations
-  (:meth:`~localize.locate.Locator.near`), at the compass heading less its estimated bias. A
+* **Tracking**: the track predicts where the drone is; if a district's map holds that position,
+  the frame is searched only there, within three standard deviations
+  (:meth:`~localize.locate.Locator.near`; over the map's edge with the window cut inwards off
+  the frame's centre), at the compass heading less its estimated bias (and, while that bias is
+  unlearnt, ``near_turn_deg`` either side when the answer is too unsure for a fix). A
   confident answer inside the gate is a *fix*: it updates the track, the compass bias and the
   motion's calibration; anything else leaves the prediction standing (the track coasts on the
   motion over water, changed fields and featureless ground, growing unsure with the distance

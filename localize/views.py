@@ -3,7 +3,9 @@
 A *pose* is a heading (where the image's top points, degrees clockwise from north) and a
 factor on the image's ground sampling distance. :func:`to_network` resamples a query image
 (H, W, 3) uint8 of ``gsd_m`` ground metres per pixel to a store's network scale, turns it
-north-up and cuts the store's window about its centre.
+north-up and cuts the store's window about its centre; :func:`shifted_view` cuts it about a
+point off the centre (an image over the map's edge), with the mask of its pixels on the image
+(:func:`share_on_image`: their share, without cutting it).
 """
 
 from __future__ import annotations
