@@ -397,17 +397,27 @@ class DistrictSearch:
             far = k * step
         return far
 
-    def _inward_shift(self, pose: Pose, col: float, row: float, slack_px: float) -> tuple[float, float] | None:
-        """The shift (map px) that takes the window at upper-left (col, row) inland with ``slack_px``
-        to spare, as far as the frame allows; None when the frame cannot reach inland."""
-        move = inward(self.store, col, row, self.store.grid.window_px / 2)
-        if move is None:
+    def _inwards(self, pose: Pose, col: float, row: float, reach_px: float
+                 ) -> tuple[tuple[float, float], float, float] | None:
+        """Which way (a unit vector, map px right and down) and how far (map px) the window at
+        upper-left (col, row) must move to lie inland (:func:`inward`, within ``reach_px``), and
+        how far along that way the image holds it (:meth:`farthest_shift`); None when it is inland,
+        no move within reach takes it there, or the image does not hold the window that far."""
+        move = inward(self.store, col, row, reach_px)
+        need = math.hypot(*move) if move is not None else 0.0
+        if not need:
             return None
-        need = math.hypot(*move)
         n = (move[0] / need, move[1] / need)
         far = self.farthest_shift(pose, n)
-        if far < need:
+        return (n, need, far) if far >= need else None
+
+    def _inward_shift(self, pose: Pose, col: float, row: float, slack_px: float) -> tuple[float, float] | None:
+        """The shift (map px) that takes the window at upper-left (col, row) inland with ``slack_px``
+        to spare, as far as the image holds it; None when the image cannot reach inland."""
+        way = self._inwards(pose, col, row, self.store.grid.window_px / 2)
+        if way is None:
             return None
+        n, need, far = way
         s = min(need + slack_px, far)
         return s * n[0], s * n[1]
 
@@ -421,15 +431,10 @@ class DistrictSearch:
                       key=lambda c: -c.support)[:EDGE_TRIES]
         out = {}
         for c in edge:
-            move = inward(st, c.col, c.row, st.grid.window_px / 4)
-            if move is None:
+            way = self._inwards(self.poses[c._view], c.col, c.row, st.grid.window_px / 4)
+            if way is None:
                 continue
-            need = math.hypot(*move)
-            n = (move[0] / need, move[1] / need)
-            pose = self.poses[c._view]
-            far = self.farthest_shift(pose, n)
-            if far < need:
-                continue
+            n, _, far = way
             # the place lies up to ``far`` beyond the edge: its shifted window between here and ``far`` in
             half = far / 2
             feats = self.shifted(c, (far * n[0], far * n[1]), c.col + half * n[0], c.row + half * n[1],
