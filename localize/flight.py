@@ -215,6 +215,8 @@ def random_path(maps: dict[str, DistrictMap], rng: np.random.Generator, district
 
 #: Standard gravity (m/s^2): a coordinated turn at bank angle b and speed v has radius v^2 / (g tan b).
 G_MPS2 = 9.80665
+#: Degrees of turn between the vertices of a flown arc.
+ARC_STEP_DEG = 2.0
 
 
 def turn_radius_m(speed_mps: float, bank_deg: float) -> float:
@@ -222,7 +224,8 @@ def turn_radius_m(speed_mps: float, bank_deg: float) -> float:
     return speed_mps ** 2 / (G_MPS2 * math.tan(math.radians(bank_deg)))
 
 
-def flown_path(pts: Sequence[tuple[float, float]], radius_m: float, step_deg: float = 2.0) -> list[tuple[float, float]]:
+def flown_path(pts: Sequence[tuple[float, float]], radius_m: float,
+               step_deg: float = ARC_STEP_DEG) -> list[tuple[float, float]]:
     """The path flown through the waypoints ``pts`` (lon, lat): at each inner waypoint the
     corner is cut by an arc of ``radius_m`` (m) tangent to both legs, tighter where a leg is too
     short for it (an arc takes at most half of either leg, so a turn that folds back on its leg
@@ -360,7 +363,7 @@ class FlightPlan:
         plane = _Plane(pts)
 
         def flown(v: float) -> np.ndarray:
-            return _fillet(plane.xy, turn_radius_m(v, self.bank_deg), 2.0)
+            return _fillet(plane.xy, turn_radius_m(v, self.bank_deg), ARC_STEP_DEG)
 
         per = self.rate_hz / (self.frames - 1)
         if self.speed_mps is not None:

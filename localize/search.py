@@ -359,17 +359,14 @@ class DistrictSearch:
             shift = self._inward_shift(self.poses[0], col, row, search_px)
             if shift is None:
                 return None
-            view, on = self.shifted_view(self.poses[0], shift)
-            feats = self.features(view[None], self.taps[1:])
+            feats, qcells, weight = self._shifted_cells(self.poses[0], shift)
             col, row = col + shift[0], row + shift[1]
         else:
             feats = self.features(self.views(self.poses), self.taps[1:])
+            qcells = self.query_cells(feats)[0]
         x, y = st.georef.window_centre(col, row, st.grid.window_px)
         c = Candidate(st.district, float(x), float(y), float(lon), float(lat), col, row, self.poses[0].heading_deg,
                       0.0, 1, False, retrieved_lon=float(lon), retrieved_lat=float(lat), offset_px=shift)
-        qcells = self.query_cells(feats)[0]
-        if shift is not None:
-            weight = _cell_weights(on, tuple(qcells.shape[1:]))
         self.refine(c, [qcells], search_px, weight)
         if not c.refined:
             return None
@@ -385,6 +382,16 @@ class DistrictSearch:
         """The query at ``pose`` as the store's window about a point ``shift_px`` map px (right,
         down) from the image's centre, and its pixels on the image (:func:`localize.views.shifted_view`)."""
         return shifted_view(self.image, self.gsd_m * pose.scale, self.store, pose.heading_deg, shift_px, size)
+
+    def _shifted_cells(self, pose: Pose, shift_px: tuple[float, float]
+                       ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+        """The maps (the taps after the store's own) of the query's window cut ``shift_px`` map px
+        from the image's centre at ``pose``, its encoded refinement cells, and the cells' weights
+        (0 off the image)."""
+        view, on = self.shifted_view(pose, shift_px)
+        feats = self.features(view[None], self.taps[1:])
+        q = self.store.refine_codec.encode(feats[self.refine_tap][0])
+        return feats, q, _cell_weights(on, tuple(q.shape[1:]))
 
     def farthest_shift(self, pose: Pose, direction: tuple[float, float]) -> float:
         """How far (map px, in refinement cells) the window can be cut from the image's centre along
@@ -449,10 +456,8 @@ class DistrictSearch:
         centre (at its pose), within ``margin_px`` of the window at upper-left (col, row); the cells
         off the frame weigh nothing. When found (not on the search's edge) ``c`` moves there, the
         shift recorded as its ``offset_px``, and the view's maps are returned; else None."""
-        view, on = self.shifted_view(self.poses[c._view], shift_px)
-        feats = self.features(view[None], self.taps[1:])
-        q = self.store.refine_codec.encode(feats[self.refine_tap][0])
-        m = self.store.reference.search(q, col, row, margin_px, weight=_cell_weights(on, tuple(q.shape[1:])))
+        feats, q, weight = self._shifted_cells(self.poses[c._view], shift_px)
+        m = self.store.reference.search(q, col, row, margin_px, weight=weight)
         if m is None or m.border:
             return None
         c.offset_px = (float(shift_px[0]), float(shift_px[1]))
@@ -510,17 +515,12 @@ class DistrictSearch:
         if not self.fits(pose):
             pose = self.poses[best._view]
         size = int(round(g.input_px * self.fine_scale))
-        weight = None
-        if best.offset_px is not None:
-            view, on = self.shifted_view(pose, best.offset_px, size)
-        else:
-            view = None
+        cut = self.shifted_view(pose, best.offset_px, size) if best.offset_px is not None else None
         if own is not None and self.fine_scale == 1 and (reuse or pose == self.poses[best._view]):
             q = own
         else:
-            q = self.features(view[None] if view is not None else self.views([pose], size), (tap,))[tap][0]
-        if best.offset_px is not None:
-            weight = _cell_weights(on, tuple(q.shape[1:]))
+            q = self.features(cut[0][None] if cut is not None else self.views([pose], size), (tap,))[tap][0]
+        weight = _cell_weights(cut[1], tuple(q.shape[1:])) if cut is not None else None
         q = q / q.norm(dim=0, keepdim=True).clamp_min(1e-6)
         m = fine_search(self.backbone, ref, q, best.col, best.row, g.scale * size / g.input_px,
                         2 * self.store.reference.cell_px, tap, weight)

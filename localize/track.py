@@ -561,9 +561,9 @@ class Tracker:
             # before the compass bias is learnt (a new track on probation, the first fixes) an
             # answer too unsure for a fix may come from a heading a few degrees off: the turns
             # either side are tried too (later they would only add chances of a wrong fix)
-            unsure = self.probation or self.heading_fixes < opt.near_turn_fixes
-            for turn in (0.0, -opt.near_turn_deg, opt.near_turn_deg):
-                if turn and (not unsure or not opt.near_turn_deg or self._counts(answer, opt.fix_confidence)):
+            unsure = bool(opt.near_turn_deg) and (self.probation or self.heading_fixes < opt.near_turn_fixes)
+            for turn in (0.0, -opt.near_turn_deg, opt.near_turn_deg) if unsure else (0.0,):
+                if turn and self._counts(answer, opt.fix_confidence):
                     break
                 try:
                     a = self.loc.near(image, gsd_m * self.altitude_scale, (h + turn) % 360.0, district, lon, lat,

@@ -118,7 +118,6 @@ def shifted_view(image: np.ndarray, gsd_m: float, store: Windowed, heading_deg: 
     """
     _check(image, gsd_m)
     size = size or store.grid.input_px
-    h, w = image.shape[:2]
     small, m = _affine(image, gsd_m, store, heading_deg, size, shift_px)
     view = cv2.warpAffine(small, m, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                           borderMode=cv2.BORDER_REFLECT)
