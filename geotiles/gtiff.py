@@ -27,7 +27,13 @@ def check_compression(compress: str) -> str:
 
 
 def rgb_profile(width: int, height: int, crs: Any, transform: Any, compress: str = "deflate") -> dict[str, Any]:
-    """The creation profile of a tiled, 3-band uint8 district map."""
+    """The creation profile of a tiled, 3-band uint8 district map.
+
+    Compressed in one thread: with ``NUM_THREADS=ALL_CPUS`` the internal mask's blocks were
+    laid out in the file in an order that changed from run to run (1 build in 12 of two 512 px
+    districts: the same pixels and mask, one mask block's offset moved), and a map must be the
+    same byte for byte however often it is rebuilt (the kill tests compare them).
+    """
     return {
         "driver": "GTiff",
         "width": width,
@@ -41,7 +47,7 @@ def rgb_profile(width: int, height: int, crs: Any, transform: Any, compress: str
         "blockysize": 256,
         "photometric": "RGB",
         "BIGTIFF": "IF_SAFER",
-        "NUM_THREADS": "ALL_CPUS",
+        "NUM_THREADS": "1",  # whatever GDAL_NUM_THREADS says: see above
         **COMPRESSIONS[check_compression(compress)],
     }
 

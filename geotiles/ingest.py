@@ -306,7 +306,7 @@ def _finish(plan: FetchPlan, summary: FetchSummary, mosaic: Callable[[Path], Non
                 summary.transform = tuple(ds.transform)[:6]
         if plan.cog:
             rasterio.shutil.copy(last, final, driver="COG", BLOCKSIZE="256", OVERVIEW_RESAMPLING="AVERAGE",
-                                 BIGTIFF="IF_SAFER", NUM_THREADS="ALL_CPUS", **cog_options(plan.compress))
+                                 BIGTIFF="IF_SAFER", NUM_THREADS="1", **cog_options(plan.compress))  # see rgb_profile
 
 
 # -- in bands, for a cluster: each band of tile rows fetched on its own, one writer merges them --
