@@ -162,6 +162,23 @@ class Candidate:
         return d
 
 
+def one_per_place(cands: list[Candidate], apart_px: float) -> list[Candidate]:
+    """The candidates less every refined one whose place (its image's centre, map px) its
+    refinement moved within ``apart_px`` of a better-supported refined one's: retrieval windows
+    apart may refine onto one place, and two answers there are one answer, not two (nor a tie
+    between places). Order kept."""
+    def place(c: Candidate) -> tuple[float, float]:
+        dc, dr = c.offset_px or (0.0, 0.0)
+        return c.col - dc, c.row - dr
+
+    kept: list[Candidate] = []
+    for c in sorted((c for c in cands if c.refined), key=lambda c: -c.support):
+        if all(math.dist(place(c), place(k)) >= apart_px for k in kept):
+            kept.append(c)
+    ids = {id(c) for c in kept}
+    return [c for c in cands if not c.refined or id(c) in ids]
+
+
 def confidence(margin: float) -> float:
     """Confidence in [0, 1) of a refined position from its peak margin."""
     return float(1.0 - math.exp(-max(margin, 0.0) / MARGIN_SCALE))
@@ -308,8 +325,8 @@ class DistrictSearch:
         return self.pruned
 
     def run(self) -> list[Candidate]:
-        """Every step: the poses pruned, the candidates, refined (with ``refine``), the best one's
-        residuals and fine stage."""
+        """Every step: the poses pruned, the candidates, refined (with ``refine``: one per place,
+        :func:`one_per_place`), the best one's residuals and fine stage."""
         self.prune()
         feats = self.features(self.views(self.poses), self.taps)
         cands = self.candidates(feats)
@@ -318,6 +335,7 @@ class DistrictSearch:
             for c in cands:
                 self.refine(c, qcells)
             shifted = self.edges(cands)
+            cands = one_per_place(cands, self.nms_px)
             found = [c for c in cands if c.refined]
             if found:
                 best = max(found, key=lambda c: c.support)

@@ -140,6 +140,24 @@ def test_refinement_reaches_metres_across_providers(store, maps, vgg):
     assert np.median(errs) < np.median(raw)
 
 
+def test_candidates_refined_onto_one_place_are_one_answer():
+    """Retrieval windows apart may refine onto one place: the better-supported answer stays, the
+    other goes (a lost frame would count them as two places, or a tie); an answer cut off the
+    image's centre is compared by the image's centre; unrefined candidates and the order stay."""
+    from localize.search import Candidate, one_per_place
+
+    def cand(col, row, support, refined=True, offset=None):
+        return Candidate("d", 0.0, 0.0, 0.0, 0.0, col, row, 0.0, 0.5, 0, refined, support=support,
+                         offset_px=offset)
+
+    a, b, c = cand(100, 100, 0.5), cand(110, 104, 0.6), cand(300, 100, 0.3)
+    loose = cand(105, 100, None, refined=False)
+    cut = cand(200, 100, 0.4, offset=(-95.0, 0.0))  # its image's centre lies at 295: c's place
+    assert one_per_place([a, b, c, loose], 30.0) == [b, c, loose]
+    assert one_per_place([a, c, cut], 30.0) == [a, cut]
+    assert one_per_place([a, b, c], 5.0) == [a, b, c]  # 10.8 px apart is two places at 5 px
+
+
 def test_dense_features_match_per_patch_ones(maps, vgg):
     g = Grid(500, 224, 16)
     with DistrictMap(maps["reference"]) as m:
