@@ -15,6 +15,12 @@ COMPRESSIONS: dict[str, dict[str, Any]] = {
     "jpeg": {"compress": "jpeg", "photometric": "ycbcr", "jpeg_quality": 90},
     "none": {"compress": "none"},
 }
+#: Compression threads of every map written (a GTiff creation option, so GDAL_NUM_THREADS cannot
+#: override it): with ALL_CPUS the internal mask's blocks were laid out in the file in an order
+#: that changed from run to run (1 build in 12 of two 512 px districts: the same pixels and mask,
+#: one mask block's offset moved), and a map must be the same byte for byte however often it is
+#: rebuilt (the kill tests compare them).
+WRITE_THREADS = "1"
 #: GDAL settings for writing: masks go inside the GeoTIFF, not in a .msk side file.
 WRITE_ENV = {"GDAL_TIFF_INTERNAL_MASK": True, "GDAL_CACHEMAX": 256}
 
@@ -27,13 +33,8 @@ def check_compression(compress: str) -> str:
 
 
 def rgb_profile(width: int, height: int, crs: Any, transform: Any, compress: str = "deflate") -> dict[str, Any]:
-    """The creation profile of a tiled, 3-band uint8 district map.
-
-    Compressed in one thread: with ``NUM_THREADS=ALL_CPUS`` the internal mask's blocks were
-    laid out in the file in an order that changed from run to run (1 build in 12 of two 512 px
-    districts: the same pixels and mask, one mask block's offset moved), and a map must be the
-    same byte for byte however often it is rebuilt (the kill tests compare them).
-    """
+    """The creation profile of a tiled, 3-band uint8 district map (compressed in
+    :data:`WRITE_THREADS`)."""
     return {
         "driver": "GTiff",
         "width": width,
@@ -47,7 +48,7 @@ def rgb_profile(width: int, height: int, crs: Any, transform: Any, compress: str
         "blockysize": 256,
         "photometric": "RGB",
         "BIGTIFF": "IF_SAFER",
-        "NUM_THREADS": "1",  # whatever GDAL_NUM_THREADS says: see above
+        "NUM_THREADS": WRITE_THREADS,
         **COMPRESSIONS[check_compression(compress)],
     }
 

@@ -35,7 +35,7 @@ from .downloader import DownloadOptions, TileDownloader, TileResult
 from .errors import InvalidParameter, TilesFailed, TooManyTiles
 from .files import atomic_output, check_output_path, temp_folder
 from .geodesy import transformer
-from .gtiff import WRITE_ENV, check_compression, cog_options, rgb_profile
+from .gtiff import WRITE_ENV, WRITE_THREADS, check_compression, cog_options, rgb_profile
 from .maps import DistrictMap
 from .providers import Provider, resolve_provider
 from .tilemath import (
@@ -306,7 +306,7 @@ def _finish(plan: FetchPlan, summary: FetchSummary, mosaic: Callable[[Path], Non
                 summary.transform = tuple(ds.transform)[:6]
         if plan.cog:
             rasterio.shutil.copy(last, final, driver="COG", BLOCKSIZE="256", OVERVIEW_RESAMPLING="AVERAGE",
-                                 BIGTIFF="IF_SAFER", NUM_THREADS="1", **cog_options(plan.compress))  # see rgb_profile
+                                 BIGTIFF="IF_SAFER", NUM_THREADS=WRITE_THREADS, **cog_options(plan.compress))
 
 
 # -- in bands, for a cluster: each band of tile rows fetched on its own, one writer merges them --

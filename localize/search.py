@@ -161,19 +161,22 @@ class Candidate:
         d.pop("_view")
         return d
 
+    @property
+    def centred_px(self) -> tuple[float, float]:
+        """Upper-left (map px) of the window about the image's centre: the matched window's less
+        its ``offset_px``."""
+        dc, dr = self.offset_px or (0.0, 0.0)
+        return self.col - dc, self.row - dr
+
 
 def one_per_place(cands: list[Candidate], apart_px: float) -> list[Candidate]:
     """The candidates less every refined one whose place (its image's centre, map px) its
     refinement moved within ``apart_px`` of a better-supported refined one's: retrieval windows
     apart may refine onto one place, and two answers there are one answer, not two (nor a tie
     between places). Order kept."""
-    def place(c: Candidate) -> tuple[float, float]:
-        dc, dr = c.offset_px or (0.0, 0.0)
-        return c.col - dc, c.row - dr
-
     kept: list[Candidate] = []
     for c in sorted((c for c in cands if c.refined), key=lambda c: -c.support):
-        if all(math.dist(place(c), place(k)) >= apart_px for k in kept):
+        if all(math.dist(c.centred_px, k.centred_px) >= apart_px for k in kept):
             kept.append(c)
     ids = {id(c) for c in kept}
     return [c for c in cands if not c.refined or id(c) in ids]
@@ -638,9 +641,9 @@ class DistrictSearch:
         centre less the candidate's ``offset_px``, the image's centre."""
         st, g = self.store, self.store.grid
         c.col, c.row = col, row
-        dc, dr = c.offset_px or (0.0, 0.0)
-        x, y = st.georef.window_centre(col - dc, row - dr, g.window_px)
-        lon, lat = st.georef.lonlat(col - dc + g.window_px / 2, row - dr + g.window_px / 2)
+        ucol, urow = c.centred_px
+        x, y = st.georef.window_centre(ucol, urow, g.window_px)
+        lon, lat = st.georef.lonlat(ucol + g.window_px / 2, urow + g.window_px / 2)
         c.x, c.y, c.lon, c.lat = float(x), float(y), float(lon), float(lat)
 
     def residuals(self, best: Candidate) -> None:
