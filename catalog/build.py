@@ -14,6 +14,7 @@ By default the tasks run in this process (``jobs`` at once, in threads). With a 
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -235,8 +236,88 @@ INDEX_PARAMS = {"backbone": DEFAULT_BACKBONE, "weights": "auto", "tap": DEFAULT_
                 "mode": "dense", "descriptor": "compact"}
 
 
+def store_windows_px(d: District, map_path: Path) -> list[int]:
+    """The window (px of the district's map) of each of its stores, in :func:`store_keys`' order."""
+    if not d.windows_m:
+        return [on_ground(map_path, INDEX_PARAMS, ("window",))["window"]]
+    from geotiles.maps import DistrictMap
+    from geotiles.samplers import MIN_WINDOW_PX
+
+    with DistrictMap(map_path) as m:
+        gsd_m = m.gsd_m
+    return [max(MIN_WINDOW_PX, round(w / gsd_m)) for w in d.windows_m]
+
+
+#: A halo's margin, in store windows: half a window lets a window centre on the border itself,
+#: the tenth more one store stride past it (where the neighbour's own store takes over).
+HALO_WINDOWS = 0.6
+
+
+def halo_params(cat: DistrictCatalog, d: District) -> dict[str, Any] | None:
+    """What the district's halo map is made of (see :func:`halo_tasks`), or None where it has
+    none: no reference map, or no other district's reference map within the margin."""
+    from geotiles.halo import halo_bounds, reaches
+    from geotiles.maps import DistrictMap
+
+    art = d.artefacts.get("reference-map")
+    if art is None:
+        return None
+    margin = math.ceil(HALO_WINDOWS * max(store_windows_px(d, art.path)))
+    others = [(o.slug, o.artefacts.get("reference-map")) for o in cat.districts() if o.slug != d.slug]
+    with DistrictMap(art.path) as m:
+        bounds, crs = halo_bounds(m, margin), m.crs
+    near = {}
+    for slug, a in others:
+        if a is not None:
+            with DistrictMap(a.path) as o:
+                if reaches(o, bounds, crs):
+                    near[slug] = a.sha256
+    if not near:
+        return None
+    return {"stage": "halo", "map_sha256": art.sha256, "margin_px": margin, "neighbours": near}
+
+
+def halo_tasks(ctx: BuildContext, districts: list[District]) -> list[Task]:
+    """The halo stage: each reference map grown by up to :data:`HALO_WINDOWS` of its largest
+    store window towards the districts beside it, and filled there from their reference maps
+    (``reference-halo.tif``, :func:`geotiles.halo.write_halo`), so that its stores hold the
+    windows across its borders: a drone over a border sees both districts, and a map that ends
+    at the border holds no window of that. A district with no other map within the margin has
+    no halo (its stores are built on its map)."""
+    from geotiles.halo import write_halo
+
+    cat = ctx.catalog
+    tasks = []
+    for d in districts:
+        params = halo_params(cat, d)
+        if params is None:
+            continue
+        own = d.artefacts["reference-map"].path
+        maps = [cat.district(s).artefacts["reference-map"].path for s in params["neighbours"]]
+
+        def run(out: Path, own=own, maps=maps, margin=params["margin_px"]) -> None:
+            write_halo(own, maps, margin, out, overwrite=True)
+
+        tasks.append(Task(d.slug, "reference-halo", cat.root / d.slug / "reference-halo.tif", params,
+                          ["data", "reference"], run))
+    return tasks
+
+
+def index_source(cat: DistrictCatalog, d: District):
+    """The map a district's stores are built on: its halo map (:func:`halo_tasks`) where it has
+    one, else its reference map (None without one)."""
+    params = halo_params(cat, d)
+    if params is None:
+        return d.artefacts.get("reference-map")
+    if not cat.up_to_date(d.slug, "reference-halo", params):
+        raise NothingToBuild(f"{d.slug}'s halo map is not built for its neighbours' maps: run dus build -c {cat.root} "
+                             "--stage halo (a default build runs it)")
+    return d.artefacts["reference-halo"]
+
+
 def index_tasks(ctx: BuildContext, districts: list[District]) -> list[Task]:
-    """The index stage: each reference map's feature store (``store-LAYER.h5``)."""
+    """The index stage: each district's feature stores (``store-LAYER.h5``), on its halo map
+    where it has one (:func:`index_source`)."""
     return [t for d in districts for t in _index_tasks(ctx.catalog, d)]
 
 
@@ -252,19 +333,14 @@ def store_keys(d: District) -> list[str]:
 
 
 def _index_tasks(cat: DistrictCatalog, d: District) -> list[Task]:
-    art = d.artefacts.get("reference-map")
+    art = index_source(cat, d)
     if art is None:
         return []
+    ref = d.artefacts["reference-map"].path  # windows are sized on the district's own map
     if not d.windows_m:
-        return [_index_task(cat, d, art, on_ground(art.path, INDEX_PARAMS, ("window", "stride")), None)]
-    from geotiles.maps import DistrictMap
-    from geotiles.samplers import MIN_WINDOW_PX
-
-    with DistrictMap(art.path) as m:
-        gsd_m = m.gsd_m
+        return [_index_task(cat, d, art, on_ground(ref, INDEX_PARAMS, ("window", "stride")), None)]
     tasks = []
-    for w in d.windows_m:  # the window's ground size, its stride a tenth of it (the index stage's ratio)
-        px = max(MIN_WINDOW_PX, round(w / gsd_m))
+    for w, px in zip(d.windows_m, store_windows_px(d, ref)):  # its stride a tenth (the index stage's ratio)
         sized = {**INDEX_PARAMS, "window": px, "stride": max(1, round(px * INDEX_PARAMS["stride"]
                                                                       / INDEX_PARAMS["window"]))}
         tasks.append(_index_task(cat, d, art, sized, w))
@@ -391,10 +467,17 @@ StageMaker = Callable[[BuildContext, list[District]], list[Task]]
 #: Stages in order; later capabilities add theirs here. A catalog stage (in CATALOG_STAGES) makes
 #: tasks of the whole catalog from every district (only the districts asked for, when optional).
 STAGES: dict[str, StageMaker] = {"fetch": fetch_tasks, "patches": patch_tasks, "classifier": classifier_tasks,
-                                  "index": index_tasks, "retrieval": retrieval_tasks, "city-index": city_index_tasks}
+                                  "halo": halo_tasks, "index": index_tasks, "retrieval": retrieval_tasks,
+                                  "city-index": city_index_tasks}
 CATALOG_STAGES = {"classifier", "retrieval", "city-index"}
 #: Stages built only when asked for (``--stage``): not part of a default build.
 OPTIONAL_STAGES = {"city-index"}
+#: A stage that another's tasks read, run before it whenever that one runs: the stores are built
+#: on the halo maps.
+REQUIRES = {"index": "halo"}
+#: Stages that may rightly have nothing to do when asked for: a fetch of local maps only, the
+#: halos of districts none of which has a neighbour.
+MAY_BE_EMPTY = {"fetch", "halo"}
 
 
 def build(root: str | Path, *, stages: list[str] | None = None, jobs: int = 1, quiet: bool = True,
@@ -448,6 +531,9 @@ def _build(ctx: BuildContext, stages: list[str] | None, districts: list[str] | N
     t0 = time.perf_counter()
     cat = ctx.catalog
     names = stages or [s for s in STAGES if s not in OPTIONAL_STAGES]
+    for stage, before in REQUIRES.items():  # a stage's own inputs, built with it when not asked for
+        if stage in names and before not in names:
+            names = [*names[:names.index(stage)], before, *names[names.index(stage):]]
     report = BuildReport()
     lock = threading.Lock()
     for stage in names:
@@ -458,7 +544,7 @@ def _build(ctx: BuildContext, stages: list[str] | None, districts: list[str] | N
             for d in picked:
                 cat.district_dir(d.slug)
         tasks = STAGES[stage](ctx, picked)
-        if stages and not tasks and stage != "fetch":  # a fetch of local maps only has nothing to do
+        if stages and not tasks and stage not in MAY_BE_EMPTY:
             raise NothingToBuild(f"stage {stage} has nothing to build from in {cat.root} (its inputs are not built: "
                                  f"run dus build -c {cat.root} first, or the stages before {stage})")
         todo = []

@@ -47,6 +47,8 @@ from .files import printable
 from .geodesy import from_lonlat, pixel_gsd_m, polygon, to_lonlat
 from .imaging import check_size
 
+#: The GeoTIFF tag of a halo map holding the district's own map within it (see :mod:`geotiles.halo`).
+DISTRICT_WINDOW_TAG = "DUS_DISTRICT_WINDOW"
 #: How a GeoTIFF marks its invalid pixels.
 MASK_KINDS = ("none", "nodata", "alpha", "internal")
 RGB = (1, 2, 3)
@@ -250,6 +252,19 @@ class DistrictMap:
     def district_name(self) -> str:
         """The district this map shows, by default (see :func:`default_district_name`)."""
         return default_district_name(self.path)
+
+    @cached_property
+    def district_window(self) -> tuple[int, int, int, int] | None:
+        """(col, row, width, height) px of the district's own map within this one, for a map with
+        a halo of its neighbours' pixels (:func:`geotiles.halo.write_halo`); None for a plain map."""
+        text = self._ds.tags().get(DISTRICT_WINDOW_TAG)
+        if text is None:
+            return None
+        try:
+            col, row, width, height = (int(v) for v in text.split())
+        except ValueError:
+            raise RasterError(f"{self.path} has a malformed {DISTRICT_WINDOW_TAG} tag {text!r}") from None
+        return col, row, width, height
 
     @cached_property
     def gsd_m(self) -> float:

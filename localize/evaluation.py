@@ -198,7 +198,8 @@ def _evaluate_district(loc: Locator, store: FeatureStore, query_map: str | Path,
         errs.seconds.append(time.perf_counter() - t0)
         best, top = cands[0], max(cands, key=lambda c: c.score)  # refined winner, retrieval's own
         tlon, tlat = q.centre_lonlat()
-        errs.district_ok.append(best.district == store.district)
+        found_in = loc.district_of(best.lon, best.lat) or best.district  # a halo's answer lies in its neighbour
+        errs.district_ok.append(found_in == store.district)
         # a wrong district is simply far away: the geodesic distance says how far
         errs.retrieval.append(float(geodesic_m(tlon, tlat, top.retrieved_lon, top.retrieved_lat)))
         told = QueryImage(q.rgb, pq.told_gsd_m, q.name, q.georef)
@@ -216,7 +217,7 @@ def _evaluate_district(loc: Locator, store: FeatureStore, query_map: str | Path,
             "refined": best.refined, "confidence": best.confidence, "support": best.support,
             "structure": best.structure, "source": best.source, "true_heading_deg": pq.true_heading_deg, "heading_deg": best.heading_deg,
             "heading_error_deg": heading_error, "true_scale": q.gsd_m / pq.told_gsd_m, "scale": best.scale,
-            "district": best.district, "true_district": store.district,
+            "district": found_in, "true_district": store.district,
         })
         errs.features.append(feat)
     return errs

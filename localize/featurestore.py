@@ -246,7 +246,8 @@ def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, op
                          gsd_m=m.gsd_m, map=str(m.path.resolve()),
                          refine_tap=rt if refine is not None else None,
                          refine_cell_px=refine[2] if refine is not None else None,
-                         structure_cell_px=structure.cell_px, faiss=o.faiss_index)
+                         structure_cell_px=structure.cell_px, faiss=o.faiss_index,
+                         district_window=m.district_window)
         # values per window: the compact code's, or a whole flattened feature map
         dims = codec.dims if codec else int(np.prod(source.maps(np.arange(1)).shape[1:]))
         content = StoreContent(source, cells, codec, fitted, o, meta, np.stack([cx, cy, lon, lat]), dims, refine,
@@ -541,6 +542,20 @@ class FeatureStore:
     @property
     def bytes_per_patch(self) -> int:
         return int(self.descriptors.shape[1]) * (2 if self.codec else 4)
+
+    def owns(self, lon: float, lat: float) -> bool:
+        """Whether (lon, lat) lies in the store's own district: its map, less any halo of the
+        neighbours' pixels around it (:attr:`StoreMeta.district_window`); on a map without one,
+        where the map holds valid pixels (its refinement cells', in stores that have them)."""
+        col, row = self.georef.px(lon, lat)
+        if self.meta.district_window is not None:
+            c0, r0, w, h = self.meta.district_window
+            return c0 <= col < c0 + w and r0 <= row < r0 + h
+        ref = self.reference
+        if ref is None:
+            return 0 <= col < self.meta.width and 0 <= row < self.meta.height
+        i, j = int(row // ref.cell_px), int(col // ref.cell_px)
+        return 0 <= i < ref.shape[0] and 0 <= j < ref.shape[1] and bool(ref.valid[i, j] > 0.5)
 
     def check_backbone(self, backbone: Backbone) -> None:
         """Refuse a query made with another backbone or preprocessing than the store's."""

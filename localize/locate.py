@@ -134,6 +134,7 @@ class Locator:
             found += self.search(self.stores[district], image, gsd_m, poses, prob).run()
         if self.options.refine:
             found.sort(key=lambda c: (c.refined, c.support if c.support is not None else -np.inf), reverse=True)
+            found = self.one_per_place(found)
         else:
             found.sort(key=lambda c: -c.score)
         for r, c in enumerate(found):
@@ -142,11 +143,35 @@ class Locator:
 
     def covering(self, lon: float, lat: float) -> str | None:
         """The district whose reference cells hold a whole window about (lon, lat), if any
-        (a window straddling two maps lies in neither store)."""
-        for name, st in self.stores.items():
-            if st.reference is not None and window_inside(st, *upper_left(st, lon, lat)):
-                return name
-        return None
+        (a window straddling two maps without halos lies in neither store); of two, the one
+        (lon, lat) lies in (:meth:`~localize.featurestore.FeatureStore.owns`)."""
+        found = [name for name, st in self.stores.items()
+                 if st.reference is not None and window_inside(st, *upper_left(st, lon, lat))]
+        return next((n for n in found if self.stores[n].owns(lon, lat)), found[0] if found else None)
+
+    def district_of(self, lon: float, lat: float) -> str | None:
+        """The district (lon, lat) lies in (:meth:`~localize.featurestore.FeatureStore.owns`: its
+        own map, not a halo of its neighbours' pixels), None outside every one. A candidate's
+        ``district`` names the store that found it, which on a halo map may be a neighbour's."""
+        return next((name for name, st in self.stores.items() if st.owns(lon, lat)), None)
+
+    def apart_m(self, district: str) -> float:
+        """Ground metres below which two answers in ``district``'s store are one place (the
+        search's ``nms_px``, three store strides by default)."""
+        st = self.stores[district]
+        return (self.options.nms_px if self.options.nms_px is not None else 3 * st.meta.stride_px) * st.gsd_m
+
+    def one_per_place(self, cands: list[Candidate]) -> list[Candidate]:
+        """The refined candidates, best supported first, less each one within :meth:`apart_m` of a
+        better-supported one of another district: stores on halo maps (:mod:`geotiles.halo`)
+        both hold the places by their common border, and one place found in both is one answer,
+        not two (nor a tie between places). Unrefined ones follow as they were."""
+        kept: list[Candidate] = []
+        for c in sorted((c for c in cands if c.refined), key=lambda c: -c.support):
+            if all(k.district == c.district or geodesic_m(c.lon, c.lat, k.lon, k.lat)
+                   >= max(self.apart_m(c.district), self.apart_m(k.district)) for k in kept):
+                kept.append(c)
+        return kept + [c for c in cands if not c.refined]
 
     def inland(self, c: Candidate, cells: int = INLAND_CELLS) -> bool:
         """Whether the candidate's window could move ``cells`` refinement cells any way and still
@@ -176,8 +201,10 @@ class Locator:
 
     def position(self, c: Candidate, query: QueryImage, **extra) -> dict:
         """A GeoJSON Point feature of the candidate, with the query's truth and errors in metres
-        (geodesic) when it is georeferenced, and ``extra`` properties."""
-        props = {**c.to_dict(), "gsd_m": query.gsd_m, "gsd_estimate_m": query.gsd_m * c.scale, **extra}
+        (geodesic) when it is georeferenced, and ``extra`` properties. Its ``district`` is the
+        one it lies in (:meth:`district_of`), ``store`` the district whose store found it."""
+        props = {**c.to_dict(), "district": self.district_of(c.lon, c.lat) or c.district, "store": c.district,
+                 "gsd_m": query.gsd_m, "gsd_estimate_m": query.gsd_m * c.scale, **extra}
         if query.georeferenced:
             tlon, tlat = query.centre_lonlat()
             props.update(true_lon=tlon, true_lat=tlat, error_m=float(geodesic_m(tlon, tlat, c.lon, c.lat)))

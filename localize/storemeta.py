@@ -50,6 +50,9 @@ class StoreMeta:
     refine_cell_px: float | None = None  # map px per refinement cell
     structure_cell_px: float | None = None  # map px per orientation field cell (version 3)
     faiss: str | None = None  # the FAISS index's kind, if the store has one
+    #: (col, row, width, height) px of the district's own map within a halo map (the store's
+    #: windows also cover its neighbours' pixels around it; :mod:`geotiles.halo`); None: the map is its own
+    district_window: tuple[int, int, int, int] | None = None
 
     @classmethod
     def from_attrs(cls, attrs: dict[str, Any], where: str = "store") -> StoreMeta:
@@ -65,9 +68,10 @@ class StoreMeta:
             backbone = json.loads(a["backbone"]) if isinstance(a["backbone"], str) else dict(a["backbone"])
             transform = tuple(float(v) for v in a["transform"])
             values = {k: v for k, v in a.items() if k in known}
-            meta = cls(**{**values, "backbone": backbone, "transform": transform,
+            tuples = {k: tuple(int(v) for v in values[k]) for k in ("district_window",) if k in values}
+            meta = cls(**{**values, "backbone": backbone, "transform": transform, **tuples,
                           **{k: _cast(known[k].type, values[k]) for k in values
-                             if k not in ("backbone", "transform")}})
+                             if k not in ("backbone", "transform", *tuples)}})
         except (TypeError, ValueError, json.JSONDecodeError) as exc:
             raise StoreError(f"{where} has a malformed attribute: {exc}") from None
         meta.check(where)
@@ -87,6 +91,8 @@ class StoreMeta:
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v > 0):
                 raise StoreError(f"{where} has {name} = {v}")
+        if self.district_window is not None and (len(self.district_window) != 4 or min(self.district_window[2:]) < 1):
+            raise StoreError(f"{where} has district_window = {self.district_window}")
         if "backbone" not in self.backbone:
             raise StoreError(f"{where} does not name its backbone")
 
@@ -95,6 +101,8 @@ class StoreMeta:
         d = asdict(self)
         d["backbone"] = json.dumps(self.backbone, sort_keys=True)
         d["transform"] = list(self.transform)
+        if self.district_window is not None:
+            d["district_window"] = list(self.district_window)
         return {k: v for k, v in d.items() if v is not None}
 
 

@@ -420,7 +420,7 @@ class Tracker:
                 found += self.loc.locate(image, gsd_m, heading_deg, heading_tolerance_deg=tol, districts=[d])
             except QueryError as exc:
                 self.refusals[str(exc)] += 1
-        return sorted((c for c in found if c.refined), key=lambda c: -c.support)
+        return [c for c in self.loc.one_per_place(found) if c.refined]
 
     # -- one frame -----------------------------------------------------------------------------
     def _motion(self, image: np.ndarray, heading_deg: float | None, gsd_m: float) -> Motion | None:
@@ -526,7 +526,8 @@ class Tracker:
             out.state = "tentative" if self.hypotheses or self.track is not None else "lost"
             out.fix = False  # a track on probation takes answers, but vouches for none yet
             # a confident answer names its district; else the classifier's votes
-            out.district = answer.district if self._counts(answer) else None if self.loc is None else self._voted()
+            out.district = ((self.district_at(answer.lon, answer.lat) or answer.district) if self._counts(answer)
+                            else None if self.loc is None else self._voted())
         out.seconds = time.perf_counter() - t0
         return out
 
@@ -551,7 +552,7 @@ class Tracker:
         # no window about the prediction on any map: one cut off the frame's centre may still fit
         # (:meth:`localize.search.DistrictSearch.near`), on the map that holds the prediction
         edge = (district := self.loc.covering(lon, lat)) is None
-        district = district or self._inside(lon, lat)
+        district = district or self.loc.district_of(lon, lat)
         if district is None:
             return "coast", False, None
         radius = min(3 * self.track.sigma_m + 10.0, opt.max_search_m)
@@ -681,21 +682,11 @@ class Tracker:
                 and self.loc.inland(answer))
 
     def district_at(self, lon: float, lat: float) -> str | None:
-        """The district at (lon, lat): the one whose store covers it, else whose map holds it
-        (even where no whole window fits), else None."""
+        """The district at (lon, lat): the one it lies in (:meth:`localize.locate.Locator.district_of`,
+        even where no whole window fits), else whose store covers it, else None."""
         if self.loc is None:
             return None
-        return self.loc.covering(lon, lat) or self._inside(lon, lat)
-
-    def _inside(self, lon: float, lat: float) -> str | None:
-        """The district whose map holds (lon, lat), even where no whole window fits."""
-        for name, st in self.loc.stores.items():
-            col, row = st.georef.px(lon, lat)
-            ref = st.reference
-            i, j = int(row // ref.cell_px), int(col // ref.cell_px)
-            if 0 <= i < ref.shape[0] and 0 <= j < ref.shape[1] and ref.valid[i, j] > 0.5:
-                return name
-        return None
+        return self.loc.district_of(lon, lat) or self.loc.covering(lon, lat)
 
     def _learn(self, answer: Candidate, heading_deg: float | None) -> None:
         """The compass bias and the altimeter's scale, from a fix's estimated heading and scale
@@ -726,7 +717,8 @@ class SingleFrames:
         districts = [] if skip else self.solo._vote(fr.image, gsd_m, fr.heading_deg)[:2]
         c = next(iter(self.solo.search(fr.image, gsd_m, fr.heading_deg, districts)), None)
         if c is not None:
-            ft.single_lon, ft.single_lat, ft.single_district = c.lon, c.lat, c.district
+            ft.single_lon, ft.single_lat = c.lon, c.lat
+            ft.single_district = self.solo.district_at(c.lon, c.lat) or c.district
             ft.single_confidence = c.confidence
 
 

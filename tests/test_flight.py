@@ -203,13 +203,9 @@ def test_cli_flight_errors(tmp_path, run_dus):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 25, open: the track coasting across the 3-frame gap between the two "
-                   "districts is lost at 20 m of filter deviation, and over Nasr City the right answers (0.99, from "
-                   "frame 26) tie with copies of its street grid, so no hypothesis is confirmed: 10 of 30 frames "
-                   "tracked, none wrong")
 def test_flight_across_a_boundary_is_tracked(demo_flight):
     """The filter converges, stays within 50 m, and switches district within a few frames of
-    the boundary."""
+    the boundary (the stores hold the windows across it: halo maps)."""
     from catalog.demoreport import flight_markdown
 
     out, r = demo_flight
