@@ -37,8 +37,9 @@ velocity.
   a row disagree with it, it is lost, and becomes a hypothesis again.
 
 Only a tracking frame has a position; its ``sigma_m`` adds ``shared_sigma_m`` to the filter's
-and its ``radius95_m`` is 2.45 times that. A frame's district is the one whose map holds the
-track's position (none between maps), or, when lost, the votes' best. The locator may be
+and its ``radius95_m`` is 2.45 times that. A frame's district is the one whose own map (not a
+halo of its neighbours' pixels) holds the track's position (none between maps), or, when lost,
+the votes' best. The locator may be
 chosen per frame by its footprint (a callable, :class:`catalog.flights.FlightLocators`).
 """
 

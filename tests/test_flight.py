@@ -230,22 +230,26 @@ def test_flight_across_a_boundary_is_tracked(demo_flight):
 
 
 def test_featureless_frames_do_not_derail_the_track(demo_flight, tmp_path, run_dus):
-    """Three frames over featureless ground (water, glare) in the first district: no fix from
-    them, and fixes again right after; tracked with the CLI."""
+    """Three frames over featureless ground (water, glare) in the first district, once the track
+    has shown itself (two frames after it converged): no fix from them, and fixes again right
+    after; tracked with the CLI."""
     import shutil
 
-    out, _ = demo_flight
+    out, r = demo_flight
     flight = tmp_path / "flight"
     shutil.copytree(out / "flight", flight)
-    for k in (4, 5, 6):
+    k0 = r["converged_at"] + 2
+    truth = [x["true_district"] for x in csv.DictReader((out / "track.csv").read_text().splitlines())]
+    assert len(set(truth[:k0 + 3])) == 1  # all in the first district
+    for k in range(k0, k0 + 3):
         cv2.imwrite(str(flight / "frames" / f"{k:06d}.png"), np.full((640, 640, 3), (60, 90, 120), np.uint8))
     track = tmp_path / "track.geojson"
     code, res, err = run_dus(["track", flight, "-c", out / "flight-catalog", "-o", track, "-q"])
     assert code == 0, err
     summary = json.loads(res)
     rows = list(csv.DictReader((tmp_path / "track.csv").read_text().splitlines()))
-    assert not any(x["fix"] == "True" for x in rows[4:7])
-    assert any(x["fix"] == "True" for x in rows[7:12])
+    assert not any(x["fix"] == "True" for x in rows[k0:k0 + 3])
+    assert any(x["fix"] == "True" for x in rows[k0 + 3:k0 + 8])
     err_m = [float(x["error_m"]) for x in rows[summary["converged_at"]:] if x["state"] == "tracking"]
     assert err_m and max(err_m) <= 50, err_m
 
