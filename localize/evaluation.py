@@ -198,7 +198,7 @@ def _evaluate_district(loc: Locator, store: FeatureStore, query_map: str | Path,
         errs.seconds.append(time.perf_counter() - t0)
         best, top = cands[0], max(cands, key=lambda c: c.score)  # refined winner, retrieval's own
         tlon, tlat = q.centre_lonlat()
-        found_in = loc.district_of(best.lon, best.lat) or best.district  # a halo's answer lies in its neighbour
+        found_in = loc.district_for(best)  # a halo's answer may lie in its neighbour
         errs.district_ok.append(found_in == store.district)
         # a wrong district is simply far away: the geodesic distance says how far
         errs.retrieval.append(float(geodesic_m(tlon, tlat, top.retrieved_lon, top.retrieved_lat)))

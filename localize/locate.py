@@ -33,6 +33,7 @@ from .search import (
     DistrictSearch,
     SearchOptions,
     check_searchable,
+    distinct_places,
     upper_left,
     window_inland,
     window_inside,
@@ -162,16 +163,16 @@ class Locator:
         return (self.options.nms_px if self.options.nms_px is not None else 3 * st.meta.stride_px) * st.gsd_m
 
     def one_per_place(self, cands: list[Candidate]) -> list[Candidate]:
-        """The refined candidates, best supported first, less each one within :meth:`apart_m` of a
-        better-supported one of another district: stores on halo maps (:mod:`geotiles.halo`)
-        both hold the places by their common border, and one place found in both is one answer,
-        not two (nor a tie between places). Unrefined ones follow as they were."""
-        kept: list[Candidate] = []
-        for c in sorted((c for c in cands if c.refined), key=lambda c: -c.support):
-            if all(k.district == c.district or geodesic_m(c.lon, c.lat, k.lon, k.lat)
-                   >= max(self.apart_m(c.district), self.apart_m(k.district)) for k in kept):
-                kept.append(c)
-        return kept + [c for c in cands if not c.refined]
+        """:func:`~localize.search.distinct_places` across stores: a refined candidate within
+        :meth:`apart_m` of a better-supported one of another district is dropped (stores on halo
+        maps, :mod:`geotiles.halo`, both hold the places by their common border; one store's own
+        are thinned by its search). Order kept."""
+        return distinct_places(cands, lambda c, k: c.district != k.district and geodesic_m(
+            c.lon, c.lat, k.lon, k.lat) < max(self.apart_m(c.district), self.apart_m(k.district)))
+
+    def district_for(self, c: Candidate) -> str:
+        """The district a candidate lies in (:meth:`district_of`), else its store's."""
+        return self.district_of(c.lon, c.lat) or c.district
 
     def inland(self, c: Candidate, cells: int = INLAND_CELLS) -> bool:
         """Whether the candidate's window could move ``cells`` refinement cells any way and still
@@ -203,7 +204,7 @@ class Locator:
         """A GeoJSON Point feature of the candidate, with the query's truth and errors in metres
         (geodesic) when it is georeferenced, and ``extra`` properties. Its ``district`` is the
         one it lies in (:meth:`district_of`), ``store`` the district whose store found it."""
-        props = {**c.to_dict(), "district": self.district_of(c.lon, c.lat) or c.district, "store": c.district,
+        props = {**c.to_dict(), "district": self.district_for(c), "store": c.district,
                  "gsd_m": query.gsd_m, "gsd_estimate_m": query.gsd_m * c.scale, **extra}
         if query.georeferenced:
             tlon, tlat = query.centre_lonlat()

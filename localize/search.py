@@ -27,6 +27,7 @@ pose, searched around a predicted position, no retrieval). Its settings are one 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import cv2
@@ -169,17 +170,22 @@ class Candidate:
         return self.col - dc, self.row - dr
 
 
-def one_per_place(cands: list[Candidate], apart_px: float) -> list[Candidate]:
-    """The candidates less every refined one whose place (its image's centre, map px) its
-    refinement moved within ``apart_px`` of a better-supported refined one's: retrieval windows
-    apart may refine onto one place, and two answers there are one answer, not two (nor a tie
-    between places). Order kept."""
+def distinct_places(cands: list[Candidate], same: Callable[[Candidate, Candidate], bool]) -> list[Candidate]:
+    """The candidates less every refined one that ``same(it, other)`` puts at the place of a
+    better-supported refined one kept: two answers at one place are one answer, not two (nor a
+    tie between places). Order kept."""
     kept: list[Candidate] = []
     for c in sorted((c for c in cands if c.refined), key=lambda c: -c.support):
-        if all(math.dist(c.centred_px, k.centred_px) >= apart_px for k in kept):
+        if not any(same(c, k) for k in kept):
             kept.append(c)
     ids = {id(c) for c in kept}
     return [c for c in cands if not c.refined or id(c) in ids]
+
+
+def one_per_place(cands: list[Candidate], apart_px: float) -> list[Candidate]:
+    """:func:`distinct_places` of one store's candidates: a place is the image's centre (map px),
+    and refinement may move retrieval windows apart onto one place, within ``apart_px``."""
+    return distinct_places(cands, lambda a, b: math.dist(a.centred_px, b.centred_px) < apart_px)
 
 
 def confidence(margin: float) -> float:

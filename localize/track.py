@@ -421,7 +421,7 @@ class Tracker:
                 found += self.loc.locate(image, gsd_m, heading_deg, heading_tolerance_deg=tol, districts=[d])
             except QueryError as exc:
                 self.refusals[str(exc)] += 1
-        return [c for c in self.loc.one_per_place(found) if c.refined]
+        return sorted((c for c in self.loc.one_per_place(found) if c.refined), key=lambda c: -c.support)
 
     # -- one frame -----------------------------------------------------------------------------
     def _motion(self, image: np.ndarray, heading_deg: float | None, gsd_m: float) -> Motion | None:
