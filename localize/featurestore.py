@@ -224,6 +224,7 @@ def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, op
     stride_cells = max(1, round(o.stride_px / g.cell_map_px))
     window = o.window_px
     with DistrictMap(map_path) as m:
+        own = m.district_window  # read first: a malformed tag fails before the dense pass, not after
         cells = window_cells(m, g, stride_cells, o.max_masked)
         if not len(cells):
             raise StoreError(f"{map_path} holds no {window} px window with at most {o.max_masked:.0%} masked")
@@ -247,7 +248,7 @@ def build_store(map_path: str | Path, output: str | Path, backbone: Backbone, op
                          refine_tap=rt if refine is not None else None,
                          refine_cell_px=refine[2] if refine is not None else None,
                          structure_cell_px=structure.cell_px, faiss=o.faiss_index,
-                         district_window=m.district_window)
+                         district_window=own)
         # values per window: the compact code's, or a whole flattened feature map
         dims = codec.dims if codec else int(np.prod(source.maps(np.arange(1)).shape[1:]))
         content = StoreContent(source, cells, codec, fitted, o, meta, np.stack([cx, cy, lon, lat]), dims, refine,

@@ -57,6 +57,9 @@ def inputs(tmp_path_factory, vgg):
         ds.write(np.full((3, 64, 64), 100, np.uint8))
     p["nogeo.tif"] = d / "nogeo.tif"
     p["tiny.tif"] = make_map(d / "tiny.tif", 1, 1, mask="none")
+    p["badtag.tif"] = make_map(d / "badtag.tif", 160, 160, mask="none")  # a halo tag no halo writes
+    with rasterio.open(p["badtag.tif"], "r+") as ds:
+        ds.update_tags(DUS_DISTRICT_WINDOW="0 0 wide")
     with rasterio.open(d / "int8.tif", "w", driver="GTiff", width=64, height=64, count=3, dtype="int8",
                        crs="EPSG:3857", transform=Affine(1.19, 0, 3.49e6, 0, -1.19, 3.51e6)) as ds:
         ds.write(np.ones((3, 64, 64), np.int8))
@@ -198,7 +201,8 @@ CASES = {
     # index
     **{f"index-{k}": ([*IDX, "{%s}" % k], needle) for k, needle in [
         ("empty.tif", "empty.tif"), ("corrupt.tif", "corrupt.tif"), ("truncated.tif", "truncated.tif"),
-        ("nogeo.tif", "georeferencing"), ("tiny.tif", "too small"), ("image.png", "image.png")]},
+        ("nogeo.tif", "georeferencing"), ("tiny.tif", "too small"), ("image.png", "image.png"),
+        ("badtag.tif", "DUS_DISTRICT_WINDOW")]},
     "index-output-is-input": (["index", "{map}", "-o", "{map}", "--overwrite", "--window", "128"], "also an input"),
     **{f"index-weights-{k}": ([*IDX, "{map}", "--weights", "{%s}" % k], "weights") for k in
        ("empty.pt", "corrupt.pt", "truncated.pt")},

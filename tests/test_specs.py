@@ -127,8 +127,12 @@ def test_store_meta_reads_old_names_and_refuses_malformed_attributes(small_store
     old = _with_attrs(small_store, tmp_path / "old.h5", gsd_m=None, ground_m_per_px=meta.gsd_m)
     with FeatureStore(old) as st:  # stores before the record name the GSD ground_m_per_px
         assert st.meta == meta
+    halo = _with_attrs(small_store, tmp_path / "halo.h5", district_window=[5, 6, 100, 80])
+    with FeatureStore(halo) as st:  # a store on a halo map reads its own map's window back
+        assert st.meta.district_window == (5, 6, 100, 80) and st.meta.to_attrs()["district_window"] == [5, 6, 100, 80]
     for bad in ({"transform": [1.0, 2.0]}, {"backbone": "not json"}, {"window_px": 0}, {"version": 9},
-                {"tap": None}, {"stride_px": float("nan")}):
+                {"tap": None}, {"stride_px": float("nan")}, {"district_window": [0, 0, 10]},
+                {"district_window": [0, 0, 0, 10]}):
         with pytest.raises(StoreError):
             FeatureStore(_with_attrs(small_store, tmp_path / "bad.h5", **bad))
 
