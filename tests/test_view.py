@@ -17,6 +17,7 @@ import socket
 import time
 import urllib.error
 import urllib.request
+from dataclasses import replace
 from pathlib import Path
 from urllib.parse import urlparse
 
@@ -272,7 +273,12 @@ def test_the_live_map_follows_a_replayed_flight(demo_flight, browser, tmp_path):
     frames = read_track_csv(out / "track.csv")
     states = [f.state for f in frames]
     first = states.index("tracking")
-    back = next(i for i in range(first, len(frames)) if states[i] != "tracking")
+    back = next((i for i in range(first, len(frames)) if states[i] != "tracking"), None)
+    if back is None:  # the track held to the end: the replay ends as if the drone flew off the map
+        last = frames[-1]
+        frames.append(replace(last, frame=last.frame + 1, time_s=last.time_s + 1.0, state="lost", mode="search",
+                              fix=False, lon=None, lat=None, sigma_m=None, radius95_m=None, district=None))
+        back = len(frames) - 1
     assert states[0] != "tracking"
     maps = {d.slug: d.artefacts["reference-map"].path for d in cat.districts() if "reference-map" in d.artefacts}
     with LiveMap(live_page(cat), "127.0.0.1", 0, tiles=maps) as live:
