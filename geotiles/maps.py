@@ -434,7 +434,7 @@ class DistrictMap:
         _, valid = self.read(out_shape=out, resampling=Resampling.nearest, strict_mask=True)
         if not valid.any():
             return None
-        to_map = self.transform * Affine.scale(self.width / out[1], self.height / out[0])
+        to_map = self.transform @ Affine.scale(self.width / out[1], self.height / out[0])
         parts = []
         for geom, _ in shapes(valid.astype(np.uint8), mask=valid, transform=to_map):
             ring = np.asarray(geom["coordinates"][0], np.float64)
@@ -467,7 +467,7 @@ class DistrictMap:
         valid = np.zeros((height, width), np.uint8)
         west, south, east, north = transform_bounds("EPSG:3857", self.crs, *bounds)
         inv = ~self.transform
-        cols, rows = zip(*(inv * xy for xy in ((west, north), (east, north), (west, south), (east, south))))
+        cols, rows = zip(*(inv @ xy for xy in ((west, north), (east, north), (west, south), (east, south))))
         c0, c1 = max(0.0, min(cols)), min(float(self.width), max(cols))
         r0, r1 = max(0.0, min(rows)), min(float(self.height), max(rows))
         if c1 <= c0 or r1 <= r0:
@@ -476,7 +476,7 @@ class DistrictMap:
         k = max(1.0, min(src.width / (2 * width), src.height / (2 * height)))
         shape = (max(1, round(src.height / k)), max(1, round(src.width / k)))
         img, ok = self.read(src, shape)
-        at = self.window_transform(src) * Affine.scale(src.width / shape[1], src.height / shape[0])
+        at = self.window_transform(src) @ Affine.scale(src.width / shape[1], src.height / shape[0])
         with self._reading():
             for i in range(3):
                 reproject(img[i], rgb[i], src_transform=at, src_crs=self.crs, dst_transform=dst,

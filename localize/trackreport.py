@@ -118,7 +118,7 @@ def plot_reliability(frames: list[FrameTrack], path: Path, title: str) -> None:
     from geotiles.imaging import pyplot
 
     plt = pyplot()
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4), dpi=110)
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4), dpi=110, layout="constrained")
     held = [f for f in frames if f.error_m is not None and f.radius95_m is not None]
     if held:
         r = np.array([f.radius95_m for f in held])
@@ -126,6 +126,8 @@ def plot_reliability(frames: list[FrameTrack], path: Path, title: str) -> None:
         a.loglog(r, np.maximum(e, 0.1), ".", ms=4, color="tab:blue")
         lim = [max(0.1, min(r.min(), e.min()) / 2), max(r.max(), e.max()) * 2]
         a.plot(lim, lim, "-", color="0.5", lw=1)
+        a.set_xlim(lim)  # else one position's log axes autoscale to nothing and the layout collapses
+        a.set_ylim(lim)
         a.set_title(f"{np.mean(e <= r):.0%} of {len(held)} positions within their 95 % radius", fontsize=9)
     a.set_xlabel("95 % radius (m)")
     a.set_ylabel("error (m, geodesic)")
@@ -141,12 +143,12 @@ def plot_reliability(frames: list[FrameTrack], path: Path, title: str) -> None:
         b.bar(mids, share, width=0.18, color="tab:orange")
         for x, i in zip(mids, range(len(mids))):
             b.text(x, 0.02, str(int((k == i).sum())), ha="center", fontsize=8)
+    b.set_xlim(0, 1)
     b.set_ylim(0, 1.05)
     b.set_xlabel("answer confidence")
     b.set_ylabel("answers within 25 m (count at the foot)")
     b.grid(alpha=0.3)
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
     _save(fig, path)
     plt.close(fig)
 
@@ -188,7 +190,8 @@ def plot_map(frames: list[FrameTrack], maps: dict[str, str | Path], path: Path, 
     ax.set_aspect("equal")
     ax.set_xlabel("x (m, EPSG:3857)")
     ax.set_ylabel("y (m, EPSG:3857)")
-    ax.legend(loc="lower right", fontsize=8)
+    if truth or est:  # a flight with neither (no truth, nothing tracked) has nothing to name
+        ax.legend(loc="lower right", fontsize=8)
     ax.set_title(title, fontsize=10)
     fig.tight_layout()
     _save(fig, path)
