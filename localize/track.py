@@ -15,7 +15,8 @@ velocity.
   (a filter moved by the same motion) or starts one. The state is *tentative* while
   hypotheses wait.
 * A hypothesis that answers from frames of their own agree with (``confirm_score``), through the
-  measured motion between them (each scores its confidence, halved if not its frame's best;
+  measured motion between them (each scores its confidence; one not its frame's best, half of
+  it times one less the best one's confidence, as the drone is in one place;
   nothing when the frame's two most confident answers tie, as a street grid's copies do),
   that no rival comes close to (``confirm_margin``; hypotheses whose positions gate each
   other are one place, merged, not rivals),
@@ -119,7 +120,8 @@ class TrackOptions:
         within a few frames however wrong the votes are.
     confirm_score, confirm_margin:
         A hypothesis becomes the track when the answers that agree with it score
-        ``confirm_score`` (each its confidence, halved for an answer not its frame's best;
+        ``confirm_score`` (each its confidence; for an answer not its frame's best, halved and
+        times the doubt in that best answer, one less its confidence;
         nothing from a frame whose two most confident answers lie within ``tie_confidence``) and
         it leads every rival by ``confirm_margin``, and not before every district has been
         searched since the track was lost.
@@ -286,6 +288,19 @@ SCALE_SIGMA = 0.06
 LEAST_TURN_DEG, LEAST_SCALE = 5.0, 0.04
 #: Squared Mahalanobis distance a fix may lie from the prediction (99.9 % of a 2-D normal).
 GATE = 13.8
+
+
+def answer_weights(answers: list[Candidate], best: Candidate | None, tie_confidence: float) -> list[float]:
+    """What each of a lost frame's counted ``answers`` scores for the hypothesis it agrees with:
+    the frame's ``best`` answer its confidence, another half its confidence times the doubt in the
+    best one (one less its confidence: the drone is in one place, so a frame sure of one place says
+    little for another); nothing at all when the two most confident lie within ``tie_confidence``
+    (a street grid answers alike in many places: its answers keep their hypotheses, unscored)."""
+    sure = sorted((float(c.confidence) for c in answers), reverse=True)
+    if len(sure) > 1 and sure[0] - sure[1] < tie_confidence:
+        return [0.0] * len(answers)
+    doubt = 1.0 - float(best.confidence or 0.0) if best is not None else 1.0
+    return [float(c.confidence) * (1.0 if c is best else 0.5 * doubt) for c in answers]
 
 
 def _merged(hypotheses: list[_Hypothesis]) -> list[_Hypothesis]:
@@ -613,15 +628,10 @@ class Tracker:
         answer = found[0] if found else None
         taken: set[int] = set()
         counted = [c for c in found if self._counts(c)][:opt.candidates]
-        # a frame whose two best answers are as confident says nothing about which place is right
-        # (a street grid answers alike in many places): its answers keep their hypotheses, unscored
-        sure = sorted((float(c.confidence) for c in counted), reverse=True)
-        tied = len(sure) > 1 and sure[0] - sure[1] < opt.tie_confidence
-        for c in counted:
+        for c, weight in zip(counted, answer_weights(counted, answer, opt.tie_confidence)):
             z = self._xy(c.lon, c.lat)
             if not self._reachable(z, time_s):
                 continue
-            weight = 0.0 if tied else float(c.confidence) * (1.0 if c is found[0] else 0.5)
             sigma = self.answer_sigma_m(c)
             fits = [(h.filter.gate(z, sigma), k) for k, h in enumerate(self.hypotheses) if k not in taken]
             g, k = min(fits, default=(math.inf, -1))

@@ -208,6 +208,22 @@ def test_hypotheses_at_one_place_are_merged_and_rivals_kept():
     assert len(_merged([hyp(0, 0, 3.0, 2.0, 1.0), hyp(30, 0, 3.0, 1.0, 1.0)])) == 2
 
 
+def test_a_frame_sure_of_one_place_says_little_for_another():
+    """A lost frame's best answer scores its confidence for its hypothesis, the others half theirs
+    times the doubt in the best (Joplin seed 4: a rival fed by second answers beside sure right
+    ones held off the confirmation for five frames); a tie scores nothing."""
+    from types import SimpleNamespace
+
+    from localize.track import answer_weights
+
+    best, second, third = (SimpleNamespace(confidence=c) for c in (0.9, 0.6, 0.5))
+    w = answer_weights([best, second, third], best, 0.05)
+    assert w[0] == pytest.approx(0.9) and w[1] == pytest.approx(0.5 * 0.6 * 0.1) and w[2] == pytest.approx(0.025)
+    unsure = SimpleNamespace(confidence=0.2)  # the best by support, too unsure to count itself
+    assert answer_weights([second], unsure, 0.05) == [pytest.approx(0.5 * 0.6 * 0.8)]
+    assert answer_weights([second, SimpleNamespace(confidence=0.58)], second, 0.05) == [0.0, 0.0]
+
+
 @pytest.mark.parametrize("step_m, learnt", [(10.0, True), (1.0, False)])
 def test_the_motion_is_calibrated_by_fixes_spread_enough(step_m, learnt):
     """The turn and scale that map the odometry onto the fixes are learnt from fixes spread along
