@@ -63,6 +63,7 @@ from .locate import Locator
 from .motion import Motion, MotionEstimator
 from .perspective import MAX_OFF_NADIR_DEG, nadir_view
 from .queries import gsd_from_camera
+from .refine import check_fine_scale
 from .search import Candidate
 
 
@@ -75,6 +76,12 @@ class TrackOptions:
     heading_tolerance_deg:
         The compass error searched when lost (degrees either side of the reading); also the
         heading's standard error in the motion before the motion is calibrated from fixes.
+    search_fine_scale:
+        The fine stage's scale in a lost frame's search (None: the locator's; see
+        :class:`~localize.search.SearchOptions`). At the store's own scale (1) its query maps come
+        from the search's own pass; the twice finer stage a single query searched at several
+        poses gets costs two more passes of four times the pixels, a quarter to a third of the search, and
+        moved no tracked flight by more than half a metre (docs/results.md).
     min_confidence:
         A lost frame's answer counts for a hypothesis at or above this confidence.
     fix_confidence:
@@ -150,6 +157,7 @@ class TrackOptions:
     """
 
     heading_tolerance_deg: float = 10.0
+    search_fine_scale: float | None = 1.0
     min_confidence: float = 0.5
     fix_confidence: float = 0.45
     fix_sigma_m: float = 3.0
@@ -178,6 +186,10 @@ class TrackOptions:
     votes: int = 5
     single_frame: bool = False
     single_every: int = 1
+
+    def __post_init__(self) -> None:
+        if self.search_fine_scale is not None:
+            check_fine_scale(self.search_fine_scale)
 
 
 @dataclass
@@ -433,7 +445,8 @@ class Tracker:
         tol = self.opt.heading_tolerance_deg if heading_deg is not None else 0.0
         for d in districts:
             try:
-                found += self.loc.locate(image, gsd_m, heading_deg, heading_tolerance_deg=tol, districts=[d])
+                found += self.loc.locate(image, gsd_m, heading_deg, heading_tolerance_deg=tol, districts=[d],
+                                         fine_scale=self.opt.search_fine_scale)
             except QueryError as exc:
                 self.refusals[str(exc)] += 1
         return sorted((c for c in self.loc.one_per_place(found) if c.refined), key=lambda c: -c.support)
@@ -716,7 +729,8 @@ class SingleFrames:
     the classifier votes for), to report beside the track: ``single(frame_track, footage_frame)``."""
 
     def __init__(self, locator: Locator | Callable[[float], Locator], options: TrackOptions) -> None:
-        self.solo = Tracker(locator, TrackOptions(**{**asdict(options), "votes": 1}))
+        # a frame on its own is searched as dus locate searches it
+        self.solo = Tracker(locator, TrackOptions(**{**asdict(options), "votes": 1, "search_fine_scale": None}))
         self.every = max(1, options.single_every)
 
     def __call__(self, ft: FrameTrack, fr) -> None:

@@ -249,3 +249,46 @@ def test_the_motion_is_calibrated_by_fixes_spread_enough(step_m, learnt):
         # barely moved, and still unsure: the motion keeps most of its uncalibrated errors
         assert abs(c - 1) < 0.04 and tracker.correction_sigma[0] > math.radians(5.0)
         assert tracker.correction_sigma[1] > 0.04
+
+
+def test_a_lost_frame_ends_with_the_fine_stage_at_the_stores_scale(demo_flight):
+    """A lost frame's search takes the fine stage's query maps from its own pass (the store's
+    scale): about a third fewer network pixels than a single query's twice finer stage, and the
+    same place. A scale the fine stage has no tap for is refused when the options are made."""
+    from catalog.build import INDEX_PARAMS
+    from catalog.flights import FlightLocators, store_windows
+    from catalog.store import DistrictCatalog
+    from localize.backbones import load_backbone
+    from localize.errors import QueryError
+    from localize.flight import read_flight
+    from localize.queries import gsd_from_camera, read_image
+    from localize.track import Tracker, TrackOptions
+
+    out, _ = demo_flight
+    flight = read_flight(out / "flight")
+    r, truth = flight.readings[0], flight.truth[0]
+    image = read_image(flight.image_path(0))
+    gsd = gsd_from_camera(r.altitude_m, r.fov_deg, image.shape[1])
+    backbone = load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"])
+    pixels: list[int] = []
+    forward = backbone.multi_features
+
+    def counted(x, taps):
+        pixels.append(x.shape[0] * x.shape[2] * x.shape[3])
+        return forward(x, taps)
+
+    backbone.multi_features = counted
+    geod = Geod(ellps="WGS84")
+    found = {}
+    with FlightLocators(store_windows(DistrictCatalog.open(out / "flight-catalog")), backbone, None,
+                        refine=True, fine=True) as locators:
+        loc = locators(gsd * image.shape[1])
+        for scale in (1.0, None):
+            pixels.clear()
+            best = Tracker(loc, TrackOptions(search_fine_scale=scale)).search(image, gsd, r.heading_deg,
+                                                                             [truth.district])[0]
+            found[scale] = (sum(pixels), geod.inv(truth.lon, truth.lat, best.lon, best.lat)[2])
+    assert found[1.0][0] < 0.8 * found[None][0], found
+    assert found[1.0][1] < 10 and found[None][1] < 10, found
+    with pytest.raises(QueryError, match="fine stage"):
+        TrackOptions(search_fine_scale=0.5)

@@ -1,0 +1,86 @@
+"""Benchmark: flight folders tracked again, with tracker options changed, side by side.
+
+Tracks each flight folder (as ``benchmarks/flight.py --workdir DIR`` or ``dus fly`` writes them)
+against a built catalog, once per variant, in one process: the default ``TrackOptions`` and each
+``--variant`` (``KEY=VALUE[,KEY=VALUE]``, fields of :class:`localize.track.TrackOptions`; ``none``
+for None), as ``dus track --refine`` tracks it. Prints one JSON row per flight and variant (the
+frame of convergence, median / p95 / max error after it, positions and fixes more than 50 m off,
+the 95 % radius's coverage, the district share after convergence, seconds per frame by mode)
+and the seconds by mode pooled per variant. The errors are deterministic; the seconds compare
+only within one run.
+
+Run: .venv/bin/python benchmarks/retrack.py CATALOG FLIGHT... [--variant search_fine_scale=none]
+     [--runtime openvino --precision bf16]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def variant_arg(text: str) -> dict:
+    """``KEY=VALUE[,KEY=VALUE]`` -> {key: value}, values read as JSON (``none`` is None)."""
+    out = {}
+    for part in text.split(","):
+        key, _, value = part.partition("=")
+        out[key.strip()] = None if value.strip().lower() == "none" else json.loads(value)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("catalog", type=Path)
+    ap.add_argument("flights", type=Path, nargs="+")
+    ap.add_argument("--variant", type=variant_arg, action="append", default=[],
+                    help="TrackOptions overrides tracked beside the defaults, e.g. search_fine_scale=none.")
+    ap.add_argument("--runtime", default="torch", choices=["torch", "onnxruntime", "openvino"])
+    ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16"])
+    args = ap.parse_args()
+
+    from catalog.build import INDEX_PARAMS
+    from catalog.flights import FlightLocators, classifier_path, store_windows
+    from catalog.store import DistrictCatalog
+    from localize.backbones import load_backbone
+    from localize.classifier import DistrictClassifier
+    from localize.flight import read_flight
+    from localize.loop import track_flight
+    from localize.track import TrackOptions, summarize
+
+    cat = DistrictCatalog.open(args.catalog)
+    backbone = load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"], runtime=args.runtime,
+                             precision=args.precision)
+    model = classifier_path(cat)
+    clf = DistrictClassifier.load(model) if model else None
+    variants = [{}, *args.variant]
+    seconds: dict[str, dict[str, list[float]]] = {}
+    for folder in args.flights:
+        flight = read_flight(folder)
+        for over in variants:
+            name = ",".join(f"{k}={v}" for k, v in over.items()) or "default"
+            with FlightLocators(store_windows(cat), backbone, clf, refine=True, fine=True) as locators:
+                t0 = time.perf_counter()
+                frames = track_flight(flight, locators, TrackOptions(**over))
+                took = time.perf_counter() - t0
+            s = summarize(frames)
+            for f in frames:
+                seconds.setdefault(name, {}).setdefault(f.mode, []).append(f.seconds)
+            e = s.error_m
+            print(json.dumps({
+                "flight": folder.name, "variant": name, "converged_at": s.converged_at,
+                "median_m": round(e.get("median", float("nan")), 1), "p95_m": round(e.get("p95", float("nan")), 1),
+                "max_m": round(e.get("max", float("nan")), 1), "wrong": s.wrong, "coverage95": s.coverage95,
+                "tracked_share": e.get("tracked_share"), "district_after": s.district_accuracy_after,
+                "seconds_per_frame": {k: round(v, 3) for k, v in s.seconds_per_frame.items()},
+                "seconds": round(took, 1)}), flush=True)
+    print(json.dumps({"runtime": args.runtime, "precision": args.precision, "seconds_by_mode": {
+        name: {mode: {"n": len(v), "median": round(float(np.median(v)), 3), "mean": round(float(np.mean(v)), 3)}
+               for mode, v in modes.items()} for name, modes in seconds.items()}}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
