@@ -35,7 +35,7 @@ from .downloader import DownloadOptions, TileDownloader, TileResult
 from .errors import InvalidParameter, TilesFailed, TooManyTiles
 from .files import atomic_output, check_output_path, temp_folder
 from .geodesy import transformer
-from .gtiff import WRITE_ENV, WRITE_THREADS, check_compression, cog_options, rgb_profile
+from .gtiff import WRITE_ENV, WRITE_THREADS, BlockRowWriter, check_compression, cog_options, rgb_profile
 from .maps import DistrictMap
 from .providers import Provider, resolve_provider
 from .tilemath import (
@@ -362,6 +362,7 @@ def merge_bands(plan: FetchPlan, bands: list[tuple[int, int]], parts: list[Path]
     def mosaic(path: Path) -> None:
         profile = rgb_profile(plan.width, plan.height, WEB_MERCATOR, plan.transform, plan.compress)
         with rasterio.open(path, "w", **profile) as dst:
+            rows = BlockRowWriter(dst)
             for band, part in zip(bands, parts):
                 sub, r0 = band_plan(plan, band)
                 if sub.height < 1:
@@ -369,9 +370,9 @@ def merge_bands(plan: FetchPlan, bands: list[tuple[int, int]], parts: list[Path]
                 with rasterio.open(part) as src:
                     for row in range(0, src.height, 256):
                         w = Window(0, row, src.width, min(256, src.height - row))
-                        at = Window(0, r0 + row, w.width, w.height)
-                        dst.write(src.read((1, 2, 3), window=w), window=at)
-                        dst.write_mask(src.dataset_mask(window=w), window=at)
+                        rows.write_above(r0 + row)
+                        rows.put(src.read((1, 2, 3), window=w), src.dataset_mask(window=w), r0 + row, 0)
+            rows.close()
 
     _finish(plan, summary, mosaic)
     summary.seconds = time.perf_counter() - t0
@@ -414,6 +415,7 @@ def _write_mosaic(plan: FetchPlan, downloader: TileDownloader, path: Path, summa
 
     profile = rgb_profile(plan.width, plan.height, WEB_MERCATOR, plan.transform, plan.compress)
     with rasterio.open(path, "w", **profile) as dst:
+        rows = BlockRowWriter(dst)
         for result in downloader.iter_results(plan.tiles.tiles(), prepare=band_first):
             t = result.tile
             c0 = (t.x - plan.tiles.xmin) * ts - col_shift
@@ -423,6 +425,7 @@ def _write_mosaic(plan: FetchPlan, downloader: TileDownloader, path: Path, summa
             progress.update(1)
             if wc1 <= wc0 or wr1 <= wr0:
                 continue
+            rows.write_above(wr0)  # tiles come row by row: the rows of blocks above this one are done
             window = Window(wc0, wr0, wc1 - wc0, wr1 - wr0)
             sl = (slice(wr0 - r0, wr1 - r0), slice(wc0 - c0, wc1 - c0))
             h, w = wr1 - wr0, wc1 - wc0
@@ -435,13 +438,12 @@ def _write_mosaic(plan: FetchPlan, downloader: TileDownloader, path: Path, summa
                 inside = geometry_mask([area_xy], (h, w), dst.window_transform(window), invert=True)
                 valid = inside if valid is None else valid & inside
             if valid is None:  # the common case: a whole, opaque tile
-                dst.write(data, window=window)
-                dst.write_mask(full_mask[:h, :w], window=window)
+                rows.put(data, full_mask[:h, :w], wr0, wc0)
             else:
-                dst.write(np.where(valid, data, 0).astype(np.uint8), window=window)
-                dst.write_mask(valid.view(np.uint8) * np.uint8(255), window=window)
+                rows.put(np.where(valid, data, 0).astype(np.uint8), valid.view(np.uint8) * np.uint8(255), wr0, wc0)
                 summary.masked_pixels += h * w - int(valid.sum())
             summary.count(result)
+        rows.close()
 
 
 def _copy_blocks(src: rasterio.io.DatasetReader, dst_path: Path, profile: dict) -> None:

@@ -288,3 +288,45 @@ def test_compression_choices(tmp_path, serve):
     with rasterio.open(s.path) as ds:
         assert ds.profile["compress"] == "jpeg"
         assert (ds.read_masks(1)[:256, :256] == 0).all() and (ds.read_masks(1) > 0).sum() > 0
+
+
+def _tiff_blocks(path: Path) -> list[tuple[list[int], list[int]]]:
+    """Each IFD's (TileOffsets, TileByteCounts) of a little-endian classic TIFF."""
+    import struct
+
+    data = path.read_bytes()
+    assert data[:4] == b"II*\x00"
+    out, ifd = [], struct.unpack("<I", data[4:8])[0]
+    while ifd:
+        n = struct.unpack("<H", data[ifd:ifd + 2])[0]
+        tags = {}
+        for i in range(n):
+            entry = data[ifd + 2 + 12 * i:ifd + 14 + 12 * i]
+            tag, kind, count = struct.unpack("<HHI", entry[:8])
+            if tag in (324, 325):  # TileOffsets, TileByteCounts: SHORT or LONG, inline when they fit
+                fmt = f"<{count}{'H' if kind == 3 else 'I'}"
+                size = struct.calcsize(fmt)
+                at = struct.unpack("<I", entry[8:])[0]
+                tags[tag] = list(struct.unpack(fmt, entry[8:8 + size] if size <= 4 else data[at:at + size]))
+        out.append((tags[324], tags[325]))
+        ifd = struct.unpack("<I", data[ifd + 2 + 12 * n:ifd + 6 + 12 * n])[0]
+    return out
+
+
+def test_a_map_is_written_once_block_by_block(tmp_path, serve):
+    """A cropped map with an area's mask (tiles offset from the map's blocks): every block is
+    written once, the pixels' in order, so the file holds nothing but its blocks (a block written
+    in parts was written again at the file's end: half a district map was dead space)."""
+    srv = serve(RecordingSource())
+    area = tmp_path / "area.geojson"
+    area.write_text(json.dumps({"type": "Feature", "properties": {},
+                                "geometry": mapping(shapely_box(31.302, 30.042, 31.328, 30.058))}))
+    path = Path(fetch(srv.template(), tmp_path / "m.tif", area=area, zoom=ZOOM, crop=True, options=opts(tmp_path)).path)
+    with rasterio.open(path) as ds:
+        assert ds.width % 256 and ds.transform.c != mercantile.xy_bounds(
+            tile_range(LngLatBbox(31.302, 30.042, 31.328, 30.058), ZOOM).tiles()[0]).left  # offset from the tiles
+        assert (ds.read_masks(1) == 0).any()
+    (pixels, pixel_bytes), (_, mask_bytes) = _tiff_blocks(path)
+    assert pixels == sorted(pixels)
+    live = sum(pixel_bytes) + sum(mask_bytes)
+    assert path.stat().st_size - live < 8192, "blocks written more than once"

@@ -116,8 +116,21 @@ def _catalog(root: Path) -> None:
     DistrictCatalog.init(root, "synthetic7", size_px=512)
 
 
+def same_map(a: Path, b: Path) -> bool:
+    """Whether two GeoTIFFs hold the same map: profile (georeferencing, layout, compression), tags,
+    pixels and mask. Not their bytes: where GDAL lays the mask's blocks among the pixels' varies
+    now and then between two runs of the same build (2 of 8 plain rebuilds of two 512 px
+    districts under load), the blocks' bytes the same."""
+    import rasterio
+
+    with rasterio.open(a) as x, rasterio.open(b) as y:
+        return (x.profile == y.profile and x.tags() == y.tags() and np.array_equal(x.read(), y.read())
+                and np.array_equal(x.dataset_mask(), y.dataset_mask()))
+
+
 def _same_files(a: Path, b: Path) -> None:
-    """Every built artefact of catalog ``a`` equals ``b``'s: GeoTIFFs byte for byte, HDF5 by content."""
+    """Every built artefact of catalog ``a`` equals ``b``'s: GeoTIFFs as maps (:func:`same_map`),
+    HDF5 by content."""
     ca, cb = DistrictCatalog.open(a), DistrictCatalog.open(b)
     for da in ca.districts():
         db = cb.district(da.slug)
@@ -129,6 +142,8 @@ def _same_files(a: Path, b: Path) -> None:
                     assert set(ha) == set(hb)
                     for name in ha:
                         assert np.array_equal(ha[name][()], hb[name][()]), (da.slug, key, name)
+            elif art.path.suffix == ".tif":
+                assert same_map(art.path, other), (da.slug, key)
             else:
                 assert art.path.read_bytes() == other.read_bytes(), (da.slug, key)
             assert not art.changed(verify=True)
@@ -152,7 +167,7 @@ def test_build_killed_five_times_then_rerun(tmp_path):
 def test_demo_killed_five_times_then_rerun(killed_demo, tmp_path):
     """The demo end to end (small districts, no flight: that is test_flight.py's), after five
     kills in its first half (fetch, patches, classifier): the rerun resumes, its maps equal an
-    uninterrupted build's byte for byte, every recorded file matches its checksum, and its
+    uninterrupted build's (:func:`same_map`), every recorded file matches its checksum, and its
     figures hold."""
     import json
 
@@ -181,4 +196,4 @@ def test_demo_killed_five_times_then_rerun(killed_demo, tmp_path):
             "-q"], env_with(tmp_path / "c2"))
     for d in DistrictCatalog.open(ref).districts():
         for key, art in d.artefacts.items():
-            assert cat.district(d.slug).artefacts[key].path.read_bytes() == art.path.read_bytes(), (d.slug, key)
+            assert same_map(cat.district(d.slug).artefacts[key].path, art.path), (d.slug, key)
