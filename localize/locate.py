@@ -86,12 +86,13 @@ class Locator:
         return self._maps[store.district]
 
     def search(self, store: FeatureStore, image: np.ndarray, gsd_m: float, poses: list[Pose],
-               probability: float | None = None, options: SearchOptions | None = None) -> DistrictSearch:
+               probability: float | None = None, options: SearchOptions | None = None,
+               shared: dict | None = None) -> DistrictSearch:
         """The search of one query in one district's store, with this locator's maps and options
-        (or ``options`` for this search)."""
+        (or ``options`` for this search); ``shared``: see :class:`~localize.search.DistrictSearch`."""
         o = options or self.options
         return DistrictSearch(store, self.backbone, image, gsd_m, poses, o, probability=probability,
-                              reference_map=self.reference_map(store) if o.fine else None)
+                              reference_map=self.reference_map(store) if o.fine else None, shared=shared)
 
     def close(self) -> None:
         for m in self._maps.values():
@@ -121,22 +122,26 @@ class Locator:
 
     def locate(self, image: np.ndarray, gsd_m: float, heading_deg: float | None = None, *,
                heading_tolerance_deg: float = 0.0, scale_tolerance: float = 0.0,
-               districts: list[str] | None = None, fine_scale: float | None = None) -> list[Candidate]:
+               districts: list[str] | None = None, fine_scale: float | None = None,
+               shared: dict | None = None) -> list[Candidate]:
         """Candidates for one query image (H, W, 3) uint8, best first.
 
         ``heading_deg`` is where the image's top points (None: unknown, the whole circle is
         searched), known within ``heading_tolerance_deg``; ``gsd_m`` is known within the
         fraction ``scale_tolerance``. ``districts`` are searched when given, else those
         :meth:`districts_for` picks. ``fine_scale``: the fine stage's scale for this query
-        (:class:`~localize.search.SearchOptions`) [default: the locator's].
+        (:class:`~localize.search.SearchOptions`) [default: the locator's]. The districts share the
+        query's network maps (one pass for all whose windows span the same ground); ``shared``
+        keeps them across calls for the same image (a dict, new for each image).
         """
         poses = search_poses(heading_deg, heading_tolerance_deg, scale_tolerance)
         opts = self.options if fine_scale is None else dataclasses.replace(self.options, fine_scale=fine_scale)
         found: list[Candidate] = []
+        shared = {} if shared is None else shared
         chosen = ([(d, None) for d in districts] if districts is not None
                   else self.districts_for(image, gsd_m, heading_deg))
         for district, prob in chosen:
-            found += self.search(self.stores[district], image, gsd_m, poses, prob, opts).run()
+            found += self.search(self.stores[district], image, gsd_m, poses, prob, opts, shared).run()
         if self.options.refine:
             found.sort(key=lambda c: (c.refined, c.support if c.support is not None else -np.inf), reverse=True)
             found = self.one_per_place(found)

@@ -74,6 +74,9 @@ OFF_FRAME_PX = 8
 EDGE_TRIES = 3
 #: Forward passes at once (bounds memory when many poses are tried).
 BATCH = 8
+#: Windows whose ground sides differ by at most this share see the query alike (0.1 network px at
+#: a 224 px window's edge): one district's network maps of the query serve the other's search.
+SHARED_WINDOW = 1e-3
 #: The fine stage's scale (times the store's network scale) when several poses are searched: a
 #: turned view has lost detail to its interpolation, and deeper maps at twice the scale match what
 #: is left best. It costs two passes of about 450 px to block3 (a north-up query takes 3x as long
@@ -264,14 +267,15 @@ class DistrictSearch:
     """One query image (H, W, 3) uint8 of ``gsd_m`` ground metres per pixel against one district's
     store, at ``poses`` (those the image is too small for are skipped; if none is left, the first
     one says why). ``probability``: the district classifier's, recorded on every candidate;
-    ``reference_map``: the store's district map for the fine stage (None: no fine stage). The store
-    and backbone must pass :func:`check_searchable` for ``options``."""
+    ``reference_map``: the store's district map for the fine stage (None: no fine stage);
+    ``shared``: the network maps of this image's views kept for the searches of other districts
+    (:meth:`pose_maps`). The store and backbone must pass :func:`check_searchable` for ``options``."""
 
     def __init__(self, store: FeatureStore, backbone: Backbone, image: np.ndarray, gsd_m: float,
                  poses: list[Pose], options: SearchOptions, *, probability: float | None = None,
-                 reference_map: DistrictMap | None = None) -> None:
+                 reference_map: DistrictMap | None = None, shared: dict | None = None) -> None:
         self.store, self.backbone, self.image, self.gsd_m = store, backbone, image, gsd_m
-        self.options, self.reference_map = options, reference_map
+        self.options, self.reference_map, self.shared = options, reference_map, shared
         fitting = [p for p in poses if self.fits(p)]
         if not fitting:
             to_network(image, gsd_m * poses[0].scale, store, poses[0].heading_deg)
@@ -309,6 +313,23 @@ class DistrictSearch:
                  for i in range(0, len(views), BATCH)]
         return {t: torch.cat([p[t] for p in parts]) for t in taps}
 
+    def pose_maps(self) -> dict[str, torch.Tensor]:
+        """The backbone's maps of the query at every pose (:meth:`features` of :meth:`views`), taken
+        from ``shared`` when another district's search made them: its views are the same where
+        its store's windows span the same ground, within :data:`SHARED_WINDOW` (districts of one
+        zoom a few km apart differ by 0.02%), at the same network size."""
+        g = self.store.grid
+        side = g.window_px * self.store.gsd_m
+        key = (tuple(self.poses), g.input_px, self.taps)
+        if self.shared is not None:
+            for (k, m), feats in self.shared.items():
+                if k == key and abs(m / side - 1) <= SHARED_WINDOW:
+                    return feats
+        feats = self.features(self.views(self.poses), self.taps)
+        if self.shared is not None:
+            self.shared[(key, side)] = feats
+        return feats
+
     def query_cells(self, feats: dict[str, torch.Tensor]) -> list[torch.Tensor]:
         """Each pose's refinement cells, encoded as the store's (dims, h, w)."""
         return [self.store.refine_codec.encode(f) for f in feats[self.refine_tap]]
@@ -337,7 +358,7 @@ class DistrictSearch:
         """Every step: the poses pruned, the candidates, refined (with ``refine``: one per place,
         :func:`one_per_place`), the best one's residuals and fine stage."""
         self.prune()
-        feats = self.features(self.views(self.poses), self.taps)
+        feats = self.pose_maps()
         cands = self.candidates(feats)
         if self.options.refine:
             qcells = self.query_cells(feats)

@@ -443,10 +443,11 @@ class Tracker:
         district the frame is too small for is skipped)."""
         found: list[Candidate] = []
         tol = self.opt.heading_tolerance_deg if heading_deg is not None else 0.0
+        shared: dict = {}  # the frame's network maps, one pass for every district alike
         for d in districts:
             try:
                 found += self.loc.locate(image, gsd_m, heading_deg, heading_tolerance_deg=tol, districts=[d],
-                                         fine_scale=self.opt.search_fine_scale)
+                                         fine_scale=self.opt.search_fine_scale, shared=shared)
             except QueryError as exc:
                 self.refusals[str(exc)] += 1
         return sorted((c for c in self.loc.one_per_place(found) if c.refined), key=lambda c: -c.support)

@@ -292,3 +292,48 @@ def test_a_lost_frame_ends_with_the_fine_stage_at_the_stores_scale(demo_flight):
     assert found[1.0][1] < 10 and found[None][1] < 10, found
     with pytest.raises(QueryError, match="fine stage"):
         TrackOptions(search_fine_scale=0.5)
+
+
+def test_districts_searched_for_one_frame_share_its_network_pass(demo_flight):
+    """The districts a frame is searched in share the query's pass at its poses (their windows span
+    the same ground): one pass fewer for two districts, and the same answers as each alone."""
+    from catalog.build import INDEX_PARAMS
+    from catalog.flights import FlightLocators, store_windows
+    from catalog.store import DistrictCatalog
+    from localize.backbones import load_backbone
+    from localize.flight import read_flight
+    from localize.queries import gsd_from_camera, read_image
+
+    out, _ = demo_flight
+    flight = read_flight(out / "flight")
+    r = flight.readings[0]
+    image = read_image(flight.image_path(0))
+    gsd = gsd_from_camera(r.altitude_m, r.fov_deg, image.shape[1])
+    backbone = load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"])
+    pixels: list[int] = []
+    forward = backbone.multi_features
+
+    def counted(x, taps):
+        pixels.append(x.shape[0] * x.shape[2] * x.shape[3])
+        return forward(x, taps)
+
+    backbone.multi_features = counted
+    geod = Geod(ellps="WGS84")
+    with FlightLocators(store_windows(DistrictCatalog.open(out / "flight-catalog")), backbone, None,
+                        refine=True, fine=True) as locators:
+        loc = locators(gsd * image.shape[1])
+        names = sorted(loc.stores)[:2]
+        assert len(names) == 2
+        alone, spent = {}, 0
+        for d in names:
+            pixels.clear()
+            alone[d] = loc.locate(image, gsd, r.heading_deg, heading_tolerance_deg=10.0, districts=[d], fine_scale=1.0)
+            spent += sum(pixels)
+        pixels.clear()
+        both = loc.locate(image, gsd, r.heading_deg, heading_tolerance_deg=10.0, districts=names, fine_scale=1.0)
+    poses_px = 5 * 224 * 224  # the compass heading +-10 degrees, every 5
+    assert sum(pixels) <= spent - 0.9 * poses_px, (sum(pixels), spent)
+    found = [c for c in both if c.refined]
+    assert found
+    for b in found:  # each answer as its district's search alone gave it
+        assert min(geod.inv(a.lon, a.lat, b.lon, b.lat)[2] for a in alone[b.district]) < 0.5, b
