@@ -251,22 +251,19 @@ def test_the_motion_is_calibrated_by_fixes_spread_enough(step_m, learnt):
         assert tracker.correction_sigma[1] > 0.04
 
 
-def test_a_lost_frame_ends_with_the_fine_stage_at_the_stores_scale(demo_flight):
-    """A lost frame's search takes the fine stage's query maps from its own pass (the store's
-    scale): about a third fewer network pixels than a single query's twice finer stage, and the
-    same place. A scale the fine stage has no tap for is refused when the options are made."""
+def _first_frame_locator(out):
+    """The demo flight's first frame (image, gsd m, reading, truth), a locator over its catalog's
+    stores with the real VGG16 (a context manager) and the list every forward pass's pixels are
+    appended to."""
     from catalog.build import INDEX_PARAMS
     from catalog.flights import FlightLocators, store_windows
     from catalog.store import DistrictCatalog
     from localize.backbones import load_backbone
-    from localize.errors import QueryError
     from localize.flight import read_flight
     from localize.queries import gsd_from_camera, read_image
-    from localize.track import Tracker, TrackOptions
 
-    out, _ = demo_flight
     flight = read_flight(out / "flight")
-    r, truth = flight.readings[0], flight.truth[0]
+    r = flight.readings[0]
     image = read_image(flight.image_path(0))
     gsd = gsd_from_camera(r.altitude_m, r.fov_deg, image.shape[1])
     backbone = load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"])
@@ -278,10 +275,22 @@ def test_a_lost_frame_ends_with_the_fine_stage_at_the_stores_scale(demo_flight):
         return forward(x, taps)
 
     backbone.multi_features = counted
+    locators = FlightLocators(store_windows(DistrictCatalog.open(out / "flight-catalog")), backbone, None,
+                              refine=True, fine=True)
+    return (image, gsd, r, flight.truth[0]), locators, pixels
+
+
+def test_a_lost_frame_ends_with_the_fine_stage_at_the_stores_scale(demo_flight):
+    """A lost frame's search takes the fine stage's query maps from its own pass (the store's
+    scale): about a third fewer network pixels than a single query's twice finer stage, and the
+    same place. A scale the fine stage has no tap for is refused when the options are made."""
+    from localize.errors import QueryError
+    from localize.track import Tracker, TrackOptions
+
+    (image, gsd, r, truth), locators, pixels = _first_frame_locator(demo_flight[0])
     geod = Geod(ellps="WGS84")
     found = {}
-    with FlightLocators(store_windows(DistrictCatalog.open(out / "flight-catalog")), backbone, None,
-                        refine=True, fine=True) as locators:
+    with locators:
         loc = locators(gsd * image.shape[1])
         for scale in (1.0, None):
             pixels.clear()
@@ -297,30 +306,9 @@ def test_a_lost_frame_ends_with_the_fine_stage_at_the_stores_scale(demo_flight):
 def test_districts_searched_for_one_frame_share_its_network_pass(demo_flight):
     """The districts a frame is searched in share the query's pass at its poses (their windows span
     the same ground): one pass fewer for two districts, and the same answers as each alone."""
-    from catalog.build import INDEX_PARAMS
-    from catalog.flights import FlightLocators, store_windows
-    from catalog.store import DistrictCatalog
-    from localize.backbones import load_backbone
-    from localize.flight import read_flight
-    from localize.queries import gsd_from_camera, read_image
-
-    out, _ = demo_flight
-    flight = read_flight(out / "flight")
-    r = flight.readings[0]
-    image = read_image(flight.image_path(0))
-    gsd = gsd_from_camera(r.altitude_m, r.fov_deg, image.shape[1])
-    backbone = load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"])
-    pixels: list[int] = []
-    forward = backbone.multi_features
-
-    def counted(x, taps):
-        pixels.append(x.shape[0] * x.shape[2] * x.shape[3])
-        return forward(x, taps)
-
-    backbone.multi_features = counted
+    (image, gsd, r, _), locators, pixels = _first_frame_locator(demo_flight[0])
     geod = Geod(ellps="WGS84")
-    with FlightLocators(store_windows(DistrictCatalog.open(out / "flight-catalog")), backbone, None,
-                        refine=True, fine=True) as locators:
+    with locators:
         loc = locators(gsd * image.shape[1])
         names = sorted(loc.stores)[:2]
         assert len(names) == 2
