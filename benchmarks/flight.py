@@ -95,9 +95,16 @@ def diagonal(root: Path) -> list[list[float]]:
 
 
 def row(seed: int | None, fs, s, track_s: float) -> dict:
-    e = s.error_m
+    """A flown flight's row: its seed, frames and length (``fs``, the fly summary) and its track's
+    figures (:func:`track_row`)."""
     return {"seed": seed, "frames": fs.frames, "over_maps": fs.covered, "length_m": round(fs.length_m),
-            "converged_at": s.converged_at, "median_m": _r(e.get("median")), "p95_m": _r(e.get("p95")),
+            **track_row(s, track_s)}
+
+
+def track_row(s, track_s: float) -> dict:
+    """A tracked flight's figures (``s``, :func:`localize.track.summarize`) and tracking time."""
+    e = s.error_m
+    return {"converged_at": s.converged_at, "median_m": _r(e.get("median")), "p95_m": _r(e.get("p95")),
             "max_m": _r(e.get("max")), "wrong_over_50m": s.wrong, "coverage95": _r(s.coverage95, 3),
             "tracked_share": _r(e.get("tracked_share"), 3), "fixes": s.fixes,
             "district_accuracy": _r(s.district_accuracy, 3), "district_accuracy_after": _r(s.district_accuracy_after, 3),

@@ -4,10 +4,10 @@ Tracks each flight folder (as ``benchmarks/flight.py --workdir DIR`` or ``dus fl
 against a built catalog, once per variant, in one process: the default ``TrackOptions`` and each
 ``--variant`` (``KEY=VALUE[,KEY=VALUE]``, fields of :class:`localize.track.TrackOptions`; ``none``
 for None), as ``dus track --refine`` tracks it. Prints one JSON row per flight and variant (the
-frame of convergence, median / p95 / max error after it, positions and fixes more than 50 m off,
-the 95 % radius's coverage, the district share after convergence, seconds per frame by mode)
-and the seconds by mode pooled per variant. The errors are deterministic; the seconds compare
-only within one run.
+figures ``benchmarks/flight.py`` gives a flight: the frame of convergence, median / p95 / max
+error after it, positions and fixes more than 50 m off, the 95 % radius's coverage, the district
+share, seconds per frame by mode) and the same pooled over the flights per variant. The errors
+are deterministic; the seconds compare only within one run.
 
 Run: .venv/bin/python benchmarks/retrack.py CATALOG FLIGHT... [--variant search_fine_scale=none]
      [--runtime openvino --precision bf16]
@@ -17,10 +17,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
-import numpy as np
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from flight import pooled, track_row  # noqa: E402
 
 
 def variant_arg(text: str) -> dict:
@@ -56,30 +58,20 @@ def main() -> None:
                              precision=args.precision)
     model = classifier_path(cat)
     clf = DistrictClassifier.load(model) if model else None
-    variants = [{}, *args.variant]
-    seconds: dict[str, dict[str, list[float]]] = {}
+    variants = {",".join(f"{k}={v}" for k, v in over.items()) or "default": over for over in [{}, *args.variant]}
+    tracked: dict[str, list] = {name: [] for name in variants}
     for folder in args.flights:
         flight = read_flight(folder)
-        for over in variants:
-            name = ",".join(f"{k}={v}" for k, v in over.items()) or "default"
+        for name, over in variants.items():
             with FlightLocators(store_windows(cat), backbone, clf, refine=True, fine=True) as locators:
                 t0 = time.perf_counter()
                 frames = track_flight(flight, locators, TrackOptions(**over))
                 took = time.perf_counter() - t0
-            s = summarize(frames)
-            for f in frames:
-                seconds.setdefault(name, {}).setdefault(f.mode, []).append(f.seconds)
-            e = s.error_m
-            print(json.dumps({
-                "flight": folder.name, "variant": name, "converged_at": s.converged_at,
-                "median_m": round(e.get("median", float("nan")), 1), "p95_m": round(e.get("p95", float("nan")), 1),
-                "max_m": round(e.get("max", float("nan")), 1), "wrong": s.wrong, "coverage95": s.coverage95,
-                "tracked_share": e.get("tracked_share"), "district_after": s.district_accuracy_after,
-                "seconds_per_frame": {k: round(v, 3) for k, v in s.seconds_per_frame.items()},
-                "seconds": round(took, 1)}), flush=True)
-    print(json.dumps({"runtime": args.runtime, "precision": args.precision, "seconds_by_mode": {
-        name: {mode: {"n": len(v), "median": round(float(np.median(v)), 3), "mean": round(float(np.mean(v)), 3)}
-               for mode, v in modes.items()} for name, modes in seconds.items()}}, indent=2))
+            tracked[name].append(frames)
+            print(json.dumps({"flight": folder.name, "variant": name, **track_row(summarize(frames), took)}),
+                  flush=True)
+    print(json.dumps({"runtime": args.runtime, "precision": args.precision,
+                      "pooled": {name: pooled(frames) for name, frames in tracked.items()}}, indent=2))
 
 
 if __name__ == "__main__":
