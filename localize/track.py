@@ -298,6 +298,11 @@ SCALE_SIGMA = 0.06
 #: The motion's heading (degrees) and scale errors however well calibrated: the compass bias
 #: wanders faster than the fixes can follow, and they share their errors.
 LEAST_TURN_DEG, LEAST_SCALE = 5.0, 0.04
+#: The calibration's scale error under which the searches take its scale (:attr:`Tracker.altitude_scale`).
+#: A search at the wrong scale answers off (on NAIP, 3.7% over the truth: 8-12 m where 1.6% under
+#: gave 1-5 m), and its answers, as fixes, hold the calibration where it is: taken at any error, the
+#: calibration's scale kept NAIP seed 1 3-5% over the truth for a dozen frames, its answers 14-23 m off.
+SEARCH_SCALE_SIGMA = 0.02
 #: Squared Mahalanobis distance a fix may lie from the prediction (99.9 % of a 2-D normal).
 GATE = 13.8
 
@@ -351,7 +356,6 @@ class Tracker:
         self.hypotheses: list[_Hypothesis] = []
         self.compass_bias = 0.0  # degrees: compass reading minus the estimated heading
         self.heading_fixes = 0  # fixes the compass bias was learnt from
-        self.altitude_scale = 1.0  # the true GSD over the altimeter's
         self.last_time: float | None = None
         self.misses = self.contradictions = 0
         self.probation = 0  # fixes a new track still needs before it reports positions
@@ -369,6 +373,17 @@ class Tracker:
         self.odometry_pairs: deque[tuple[complex, complex]] = deque(maxlen=60)
         #: why searches could not run (the frame too small for a store's window ...), and how often
         self.refusals: Counter[str] = Counter()
+
+    @property
+    def altitude_scale(self) -> float:
+        """The true GSD over the altimeter's, as the searches take it: the motion calibration's scale
+        (:meth:`_calibrate`: the fixes against the motion summed between them) once its standard
+        error is under :data:`SEARCH_SCALE_SIGMA`, else 1 (the altimeter as it reads). Not each
+        fix's own scale: its quadrant fit (:meth:`localize.search.DistrictSearch.turn`) spans half
+        a window (40 px on NAIP's 5 m map, 2.5% a pixel), and consecutive frames over the same
+        ground share its error."""
+        c = self.correction
+        return float(abs(c)) if self.correction_sigma[1] <= SEARCH_SCALE_SIGMA else 1.0
 
     # -- coordinates ---------------------------------------------------------------------------
     def _xy(self, lon: float, lat: float) -> np.ndarray:
@@ -714,15 +729,12 @@ class Tracker:
         return self.loc.district_of(lon, lat) or self.loc.covering(lon, lat)
 
     def _learn(self, answer: Candidate, heading_deg: float | None) -> None:
-        """The compass bias and the altimeter's scale, from a fix's estimated heading and scale
-        (a running mean, so one poor estimate moves them little)."""
+        """The compass bias from a fix's estimated heading (a running mean, so one poor estimate
+        moves it little). The altimeter's scale is the motion calibration's (:attr:`altitude_scale`)."""
         if heading_deg is not None and answer.heading_deg is not None:
             bias = (heading_deg - answer.heading_deg + 180) % 360 - 180
             self.compass_bias += 0.3 * ((bias - self.compass_bias + 180) % 360 - 180)
             self.heading_fixes += 1
-        if answer.scale and math.isfinite(answer.scale):
-            # the answer's scale is relative to the GSD it was searched at (already corrected)
-            self.altitude_scale = float(np.clip(self.altitude_scale * answer.scale ** 0.5, 0.8, 1.25))
 
 
 class SingleFrames:

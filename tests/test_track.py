@@ -229,7 +229,8 @@ def test_the_motion_is_calibrated_by_fixes_spread_enough(step_m, learnt):
     """The turn and scale that map the odometry onto the fixes are learnt from fixes spread along
     the flight (300 m: the true 4 degrees and 4 %, to within 2 degrees), while fixes along 30 m,
     whose shared errors would swing them, leave them near the prior (no turn, no scale) and
-    unsure."""
+    unsure. The scale learnt is the searches' too (the altimeter's bias) once it is that sure,
+    whatever a fix's own scale says."""
     from types import SimpleNamespace
 
     from localize.track import Tracker
@@ -249,6 +250,12 @@ def test_the_motion_is_calibrated_by_fixes_spread_enough(step_m, learnt):
         # barely moved, and still unsure: the motion keeps most of its uncalibrated errors
         assert abs(c - 1) < 0.04 and tracker.correction_sigma[0] > math.radians(5.0)
         assert tracker.correction_sigma[1] > 0.04
+    # the searches' GSD is scaled by that same calibration once it is sure (else the altimeter's
+    # reading stands), never by a fix's own (quadrant-fit) scale
+    searched = abs(c) if learnt else 1.0
+    assert tracker.altitude_scale == pytest.approx(searched)
+    tracker._learn(SimpleNamespace(heading_deg=None, scale=1.06), None)
+    assert tracker.altitude_scale == pytest.approx(searched)
 
 
 def _first_frame_locator(out):
