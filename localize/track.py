@@ -299,9 +299,10 @@ SCALE_SIGMA = 0.06
 #: wanders faster than the fixes can follow, and they share their errors.
 LEAST_TURN_DEG, LEAST_SCALE = 5.0, 0.04
 #: The calibration's scale error under which the searches take its scale (:attr:`Tracker.altitude_scale`).
-#: A search at the wrong scale answers off (on NAIP, 3.7% over the truth: 8-12 m where 1.6% under
-#: gave 1-5 m), and its answers, as fixes, hold the calibration where it is: taken at any error, the
-#: calibration's scale kept NAIP seed 1 3-5% over the truth for a dozen frames, its answers 14-23 m off.
+#: A search at the wrong scale answers off (NAIP seed 4, searched 3.7% over the truth: its near
+#: answers 8.6 m off at the median, 4.1 m at the altimeter's reading, 1.6% under), and its answers,
+#: as fixes, hold the calibration where it is: taken at any error, the calibration's scale kept
+#: NAIP seed 1 3-5% over the truth for a dozen frames, its answers 14-23 m off.
 SEARCH_SCALE_SIGMA = 0.02
 #: Squared Mahalanobis distance a fix may lie from the prediction (99.9 % of a 2-D normal).
 GATE = 13.8
