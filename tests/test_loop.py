@@ -276,9 +276,14 @@ def test_realtime_takes_the_newest_frame_and_the_autopilots_readings(demo_flight
     rate on the wall clock."""
     out, _ = demo_flight
     clip = _clip(out / "flight", tmp_path / "clip", 8)
+    rows = [r.split(",") for r in (clip / "cameras.csv").read_text().splitlines()[1:]]
+    # a 10 fps camera (each of the flight's 1 s frames taken ten times): a search takes longer
+    # than 0.1 s on any CPU, so frames come faster than the track can take them on every machine
+    table = (clip / "cameras.csv").read_text().splitlines()[:1]
+    table += [",".join([r[0], f"{float(r[1]) + k / 10:.3f}", *r[2:]]) for r in rows for k in range(10)]
+    (clip / "cameras.csv").write_text("\n".join(table) + "\n")
     video = tmp_path / "clip.mp4"
     write_video(clip, video).unlink()  # a camera with no telemetry file
-    rows = [r.split(",") for r in (clip / "cameras.csv").read_text().splitlines()[1:]]
     peer = _Peer(lambda s: (float(rows[min(int(s), 7)][2]), float(rows[min(int(s), 7)][3])))
     try:
         code, stdout, err = run_dus(["track", video, "-c", out / "flight-catalog", "--fov", "94", "--realtime",
@@ -289,8 +294,8 @@ def test_realtime_takes_the_newest_frame_and_the_autopilots_readings(demo_flight
     assert code == 0, err
     loop = json.loads(stdout)["loop"]
     skipped = int(err.split("warning: ")[1].split()[0]) if "no altitude yet" in err else 0
-    assert loop["frames_read"] == 8 and loop["frames_dropped"] >= 1
-    assert loop["frames_tracked"] + loop["frames_dropped"] + skipped == 8 and loop["frames_tracked"] >= 2
+    assert loop["frames_read"] == 80 and loop["frames_dropped"] >= 1
+    assert loop["frames_tracked"] + loop["frames_dropped"] + skipped == 80 and loop["frames_tracked"] >= 2
     assert loop["rate_hz"] == pytest.approx(10, rel=0.1)
     when = np.array([w for w, _ in peer.got])
     assert np.median(np.diff(when)) == pytest.approx(0.1, rel=0.1)
