@@ -276,11 +276,11 @@ def test_realtime_takes_the_newest_frame_and_the_autopilots_readings(demo_flight
     rate on the wall clock."""
     out, _ = demo_flight
     clip = _clip(out / "flight", tmp_path / "clip", 8)
-    rows = [r.split(",") for r in (clip / "cameras.csv").read_text().splitlines()[1:]]
+    header, *lines = (clip / "cameras.csv").read_text().splitlines()
+    rows = [r.split(",") for r in lines]
     # a 10 fps camera (each of the flight's 1 s frames taken ten times): a search takes longer
     # than 0.1 s on any CPU, so frames come faster than the track can take them on every machine
-    table = (clip / "cameras.csv").read_text().splitlines()[:1]
-    table += [",".join([r[0], f"{float(r[1]) + k / 10:.3f}", *r[2:]]) for r in rows for k in range(10)]
+    table = [header] + [",".join([r[0], f"{float(r[1]) + k / 10:.3f}", *r[2:]]) for r in rows for k in range(10)]
     (clip / "cameras.csv").write_text("\n".join(table) + "\n")
     video = tmp_path / "clip.mp4"
     write_video(clip, video).unlink()  # a camera with no telemetry file
