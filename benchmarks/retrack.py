@@ -10,12 +10,17 @@ share, seconds per frame by mode) and the same pooled over the flights per varia
 are deterministic; the seconds compare only within one run.
 
 Run: .venv/bin/python benchmarks/retrack.py CATALOG FLIGHT... [--variant search_fine_scale=none]
-     [--runtime openvino --precision bf16]
+     [--runtime openvino --precision bf16] [--frames-dir DIR]
+
+``--frames-dir`` also writes each flight's frames per variant, one CSV row a frame
+(``FLIGHT--VARIANT.csv``, the fields of :class:`localize.track.FrameTrack`), to compare them frame by frame.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
+import dataclasses
 import json
 import sys
 import time
@@ -34,6 +39,16 @@ def variant_arg(text: str) -> dict:
     return out
 
 
+def write_frames(path: Path, frames: list) -> None:
+    """One CSV row a tracked frame (:class:`localize.track.FrameTrack`'s fields)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rows = [dataclasses.asdict(f) for f in frames]
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else ["frame"])
+        w.writeheader()
+        w.writerows(rows)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("catalog", type=Path)
@@ -42,6 +57,7 @@ def main() -> None:
                     help="TrackOptions overrides tracked beside the defaults, e.g. search_fine_scale=none.")
     ap.add_argument("--runtime", default="torch", choices=["torch", "onnxruntime", "openvino"])
     ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16"])
+    ap.add_argument("--frames-dir", type=Path, help="Write each flight's frames per variant as CSV here.")
     args = ap.parse_args()
 
     from catalog.build import INDEX_PARAMS
@@ -68,6 +84,8 @@ def main() -> None:
                 frames = track_flight(flight, locators, TrackOptions(**over))
                 took = time.perf_counter() - t0
             tracked[name].append(frames)
+            if args.frames_dir:
+                write_frames(args.frames_dir / f"{folder.name}--{name}.csv", frames)
             print(json.dumps({"flight": folder.name, "variant": name, **track_row(summarize(frames), took)}),
                   flush=True)
     print(json.dumps({"runtime": args.runtime, "precision": args.precision,
