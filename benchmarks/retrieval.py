@@ -13,7 +13,8 @@
 10%; heading unknown) by several methods side by side on the same queries, in turns, in one
 process: ``--methods`` (default: ``baseline`` = torch fp32 with every pose given the network,
 the search before issue 27; ``fast`` = OpenVINO bf16 with the poses pruned by the structure
-correlation), on ``--data`` (``naip``: the 2010 map as reference, 2020 as query, 500 m windows;
+correlation and, when the heading is unknown, the best candidates verified by the ground beyond
+the window, :mod:`localize.context`; ``fast-no-context`` the same without that), on ``--data`` (``naip``: the 2010 map as reference, 2020 as query, 500 m windows;
 ``joplin``: pre-tornado reference, post-tornado query on its grid, 100 m windows; ``synthetic``:
 heliopolis at ``--size``), ``--queries`` per seed of ``--seeds`` (the baseline on
 ``--baseline-seeds`` only, it is slow). Each method's row: seconds per query (mean, median),
@@ -131,10 +132,12 @@ def side_by_side(b, store_path: Path, ref_map: Path, query_map: Path, n: int, se
 #: --speed's cases: (evaluate-retrieval's --rotate, --scale-error).
 SPEED_CASES = {"none": ("none", 0.0), "tolerance": ("tolerance", 0.0), "scale": ("none", 0.1),
                "unknown": ("unknown", 0.0)}
-#: --speed's methods: name -> (runtime, precision, pose pruning).
-SPEED_METHODS = {"baseline": ("torch", "fp32", False), "fast": ("openvino", "bf16", True),
-                 "torch-bf16": ("torch", "bf16", True), "openvino-fp32": ("openvino", "fp32", True),
-                 "fast-all-poses": ("openvino", "bf16", False)}
+#: --speed's methods: name -> (runtime, precision, pose pruning, context: the ground beyond the window
+#: verifying the best candidates when the heading is unknown, :mod:`localize.context`).
+SPEED_METHODS = {"baseline": ("torch", "fp32", False, False), "fast": ("openvino", "bf16", True, True),
+                 "torch-bf16": ("torch", "bf16", True, True), "openvino-fp32": ("openvino", "fp32", True, True),
+                 "fast-all-poses": ("openvino", "bf16", False, True),
+                 "fast-no-context": ("openvino", "bf16", True, False)}
 
 
 class StageClock:
@@ -227,8 +230,8 @@ def speed(a, tmp: Path) -> dict:
 
     clock = StageClock()
     methods = {m: SPEED_METHODS[m] for m in a.methods.split(",")}
-    backbones = {(rt, pr): load_backbone("vgg16", runtime=rt, precision=pr) for rt, pr, _ in methods.values()}
-    out: dict = {"methods": {m: dict(zip(("runtime", "precision", "prune"), v)) for m, v in methods.items()},
+    backbones = {(rt, pr): load_backbone("vgg16", runtime=rt, precision=pr) for rt, pr, _, _ in methods.values()}
+    out: dict = {"methods": {m: dict(zip(("runtime", "precision", "prune", "context"), v)) for m, v in methods.items()},
                  "queries_per_seed": a.queries, "seeds": a.seeds, "baseline_seeds": a.baseline_seeds,
                  "cpu_threads": torch.get_num_threads(), "data": {}}
     for data in a.data.split(","):
@@ -237,10 +240,12 @@ def speed(a, tmp: Path) -> dict:
         res: dict = {"store": str(store_path.name), "query_map": str(qmap.name), "cases": {}}
         with FeatureStore(store_path) as st:
             locs = {}
-            for m, (rt, pr, prune) in methods.items():
+            for m, (rt, pr, prune, context) in methods.items():
                 loc = Locator([st], backbones[(rt, pr)], refine=True)
                 if not prune:
                     loc.options = dataclasses.replace(loc.options, prune_keep=None)
+                if not context:
+                    loc.options = dataclasses.replace(loc.options, context_top=0)
                 locs[m] = loc
             for case in a.cases.split(","):
                 rotate, scale_error = SPEED_CASES[case]

@@ -16,7 +16,11 @@ store, and runs the search in public steps, each a method:
    over its rivals plus a little of the retrieval score and of the structure correlation. The
    best candidates on the edge of where windows fit (the image over the map's edge) are searched
    again with the window cut inwards off the image's centre (:meth:`~DistrictSearch.edges`).
-4. :meth:`~DistrictSearch.residuals`: the best one's heading and scale left over by the pose grid;
+4. :meth:`~DistrictSearch.context`: where the whole circle is searched, the best refined
+   candidates' support gains the cosine of the image's ground beyond the window with the map's
+   there (:mod:`localize.context`): a look-alike window at another heading rarely has look-alike
+   surroundings.
+5. :meth:`~DistrictSearch.residuals`: the best one's heading and scale left over by the pose grid;
    :meth:`~DistrictSearch.fine`: its position finished by the fine stage.
 
 :meth:`~DistrictSearch.run` is all of it; :meth:`~DistrictSearch.near` is the tracker's step (one
@@ -37,6 +41,7 @@ import torch
 from geotiles.maps import DistrictMap
 
 from .backbones import Backbone
+from .context import context_view, map_context, query_context, ring_cosine
 from .errors import QueryError, StoreError
 from .featurestore import FeatureStore
 from .refine import check_fine_scale, fine_search, fine_tap, parabola_offset
@@ -82,6 +87,17 @@ SHARED_WINDOW = 1e-3
 #: is left best. It costs two passes of about 450 px to block3 (a north-up query takes 3x as long
 #: with it), small beside a wide search's passes; one pose keeps 1.
 WIDE_FINE_SCALE = 2.0
+#: Refined candidates whose context is measured when the whole circle is searched (each costs two
+#: forward passes of the image's disc, fewer where candidates share a pose), and the context's
+#: weight in their support. On the 120 heading-unknown queries of `benchmarks/retrieval.py --speed
+#: --data naip` (their refined candidates scored offline) the best 7 or 10 verified put 111 answers
+#: within 100 m (107 without), the best 5 110, the best 3 109, at any weight from 1 up (0.5: one
+#: fewer); in the search itself 111 (92.5%) at 1.77 s a query against 1.06 s, Joplin 119 against
+#: 118 (docs/results.md).
+CONTEXT_TOP = 7
+CONTEXT_WEIGHT = 1.0
+#: Headings searched at most this far apart all round count as the whole circle.
+CIRCLE_STEP_DEG = 30.0
 
 
 @dataclass(frozen=True)
@@ -111,6 +127,10 @@ class SearchOptions:
         With ``refine`` on a store with an orientation field and at least :data:`PRUNE_MIN_POSES`
         poses: the network runs only for the ``prune_keep`` poses whose structure correlation peaks
         highest and the poses next to them (None: every pose).
+    context_top:
+        With ``refine``, a reference map, and the whole circle searched (the heading unknown): the
+        best this many refined candidates gain :data:`CONTEXT_WEIGHT` times their context in their
+        support (:meth:`DistrictSearch.context`; 0: none).
     """
 
     top_k: int = 10
@@ -123,12 +143,15 @@ class SearchOptions:
     score_weight: float = SCORE_WEIGHT
     structure_weight: float = STRUCTURE_WEIGHT
     prune_keep: int | None = PRUNE_KEEP
+    context_top: int = CONTEXT_TOP
 
     def __post_init__(self) -> None:
         if self.top_k < 1:
             raise QueryError(f"top_k must be at least 1, got {self.top_k}")
         if self.fine_scale is not None:
             check_fine_scale(self.fine_scale)
+        if self.context_top < 0:
+            raise QueryError(f"context_top must be at least 0, got {self.context_top}")
 
 
 @dataclass
@@ -158,6 +181,9 @@ class Candidate:
     #: the matched window's centre from the image's (map px, right and down), when the window was
     #: cut off the image's centre (:meth:`DistrictSearch.shifted`); its position is the image's centre
     offset_px: tuple[float, float] | None = None
+    #: the cosine of the image's ground beyond the window with the map's there (the whole circle
+    #: searched; :mod:`localize.context`), counted in the support
+    context: float | None = None
     _view: int = field(default=0, repr=False)
 
     def to_dict(self) -> dict:
@@ -297,6 +323,9 @@ class DistrictSearch:
         self._heading_step = (min((b - a) % 360 for a, b in zip(headings, headings[1:] + headings[:1]))
                               if len(headings) > 1 else 0.0)
         self._scale_step = scales[1] - scales[0] if len(scales) > 1 else 0.0
+        #: every heading searched (before pruning): look-alikes at other headings are the risk
+        self.whole_circle = len(headings) > 1 and max(
+            (b - a) % 360 for a, b in zip(headings, headings[1:] + headings[:1])) <= CIRCLE_STEP_DEG
 
     def fits(self, p: Pose) -> bool:
         """Whether the image holds the store's window at pose ``p``."""
@@ -367,6 +396,8 @@ class DistrictSearch:
             shifted = self.edges(cands)
             cands = one_per_place(cands, self.nms_px)
             found = [c for c in cands if c.refined]
+            if self.whole_circle:
+                self.context(found)
             if found:
                 best = max(found, key=lambda c: c.support)
                 if best.offset_px is None:
@@ -548,6 +579,50 @@ class DistrictSearch:
         best.heading_deg = float((best.heading_deg + angle) % 360.0)  # clockwise in map px is clockwise on the ground
         best.scale = float(best.scale * stretch)
         return True
+
+    def context(self, found: list[Candidate]) -> int:
+        """The best ``context_top`` refined candidates by support gain :data:`CONTEXT_WEIGHT` times
+        their context: the image turned north-up at the candidate's pose and the reference map about
+        it, as wide as the image's disc, through the store's tap; the cosine of their cells beyond the window and on both (see
+        :mod:`localize.context`). Nothing without a reference map or when the image's disc reaches
+        too little past the window, nor for a window cut off the image's centre (:meth:`edges`:
+        its own cells lie on that ground already). Returns the candidates measured."""
+        ref, st = self.reference_map, self.store
+        if ref is None or not self.options.context_top:
+            return 0
+        g, tap = st.grid, st.meta.tap
+        top = sorted((c for c in found if c.offset_px is None), key=lambda c: -c.support)[:self.options.context_top]
+        window_m = g.window_px * st.gsd_m
+        views = {}
+        for c in top:
+            v = context_view(self.image.shape, self.gsd_m * c.scale, window_m, g.input_px,
+                             self.backbone.taps[tap].stride)
+            if v is not None:
+                views[id(c)] = v
+        top = [c for c in top if id(c) in views]
+        if not top:
+            return 0
+        poses = {}  # the image's view at each pose, shared by the candidates there
+        for c in top:
+            poses.setdefault((c.heading_deg, c.scale), query_context(self.image, self.gsd_m * c.scale, c.heading_deg,
+                                                                    views[id(c)]))
+        maps = [map_context(ref, (c.centred_px[0] + g.window_px / 2, c.centred_px[1] + g.window_px / 2), st.gsd_m,
+                            views[id(c)]) for c in top]
+        keys = list(poses)
+        # one batch per view size (candidates' scales may differ)
+        images = [poses[k] for k in keys] + [m[0] for m in maps]
+        feats: list[torch.Tensor] = [None] * len(images)  # type: ignore[list-item]
+        for size in {im.shape[0] for im in images}:
+            idx = [i for i, im in enumerate(images) if im.shape[0] == size]
+            f = self.features(np.stack([images[i] for i in idx]), (tap,))[tap]
+            for i, fi in zip(idx, f):
+                feats[i] = fi
+        for k, (c, (_, on_map)) in enumerate(zip(top, maps)):
+            q = feats[keys.index((c.heading_deg, c.scale))]
+            c.context = ring_cosine(q, feats[len(keys) + k], views[id(c)].ring & on_map)
+            if c.context is not None:
+                c.support += CONTEXT_WEIGHT * c.context
+        return len(top)
 
     def fine(self, best: Candidate, own: torch.Tensor | None = None, reuse: bool = False) -> None:
         """Metres: the best candidate's position from :attr:`fine_tap` maps of the query at its

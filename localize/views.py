@@ -127,6 +127,31 @@ def shifted_view(image: np.ndarray, gsd_m: float, store: Windowed, heading_deg: 
     return view, on.astype(bool)
 
 
+def turned_square(image: np.ndarray, gsd_m: float, heading_deg: float | None, side_m: float,
+                  size: int) -> np.ndarray:
+    """The north-up square of ``side_m`` ground metres about the centre of an image of ``gsd_m``
+    metres per pixel whose top points to ``heading_deg``, at ``size`` px (size, size, 3) uint8,
+    as :func:`to_network` cuts a window (area-averaged first, then turned, bilinear); what lies
+    beyond the image reflects it."""
+    _check(image, gsd_m)
+    small, m = _affine(image, gsd_m, _Square(_Side(side_m)), heading_deg, size, (0.0, 0.0))
+    return cv2.warpAffine(small, m, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REFLECT)
+
+
+@dataclass(frozen=True)
+class _Side:
+    window_px: float
+
+
+@dataclass(frozen=True)
+class _Square:
+    """A square of ground as :func:`_affine` takes a store's window: ``grid.window_px`` metres."""
+
+    grid: _Side
+    gsd_m: float = 1.0
+
+
 def share_on_image(shape: tuple[int, ...], gsd_m: float, store: Windowed, heading_deg: float | None,
                    shift_px: tuple[float, float], samples: int = 24) -> float:
     """The share of the window that :func:`shifted_view` cuts from an image of ``shape`` (H, W, ...)
