@@ -24,8 +24,11 @@ from .views import turned_square
 
 #: Cells beyond the window that must lie on the disc and the map for a context to be measured.
 MIN_CONTEXT_CELLS = 8
-#: A context needs the disc to reach this far past the window (its diameter over the window's side).
+#: A context needs the disc to reach this far past the window (its diameter over the window's side),
+#: and reaches no farther than MAX_REACH windows across (a photo many windows wide would cost passes
+#: of many times the window's pixels for ground the look-alikes rarely share anyway).
 MIN_REACH = 1.1
+MAX_REACH = 2.0
 
 
 @dataclass(frozen=True)
@@ -44,10 +47,12 @@ def context_view(image_shape: tuple[int, ...], gsd_m: float, window_m: float, in
                  stride: int) -> ContextView | None:
     """The :class:`ContextView` of an image of ``image_shape`` (H, W, ...) at ``gsd_m`` ground metres
     per pixel, for a store whose windows span ``window_m`` metres at ``input_px`` network px and
-    whose tap has ``stride``. None when the image's disc reaches too little past the window."""
+    whose tap has ``stride``: the image's inscribed disc, at most :data:`MAX_REACH` windows across.
+    None when the disc reaches too little past the window."""
     disc_m = min(image_shape[:2]) * gsd_m
     if disc_m < MIN_REACH * window_m:
         return None
+    disc_m = min(disc_m, MAX_REACH * window_m)
     cells = max(1, int(round(disc_m / window_m * input_px / stride)))
     size = cells * stride
     side_m = size / input_px * window_m

@@ -12,7 +12,7 @@ from rasterio.windows import Window
 
 from geotiles.geodesy import geodesic_m
 from geotiles.maps import DistrictMap
-from localize.context import MIN_CONTEXT_CELLS, context_view
+from localize.context import MAX_REACH, MIN_CONTEXT_CELLS, context_view
 from localize.features import Grid
 from localize.featurestore import FeatureStore
 from localize.locate import Locator
@@ -32,6 +32,9 @@ def test_context_view_counts_the_ring_beyond_the_window():
     assert not np.any(v.ring & (np.abs(du) <= 250) & (np.abs(dv) <= 250))  # never the window's own cells
     # an image no wider than the window has no ground beyond it
     assert context_view((100, 100, 3), 5.0, 500.0, 224, 16) is None
+    # a photo many windows wide is looked at no farther than MAX_REACH windows across
+    big = context_view((4000, 6000, 3), 1.0, 500.0, 224, 16)
+    assert big.side_m <= MAX_REACH * 500 + 500 / 224 * 16 and big.cells == round(MAX_REACH * 224 / 16)
 
 
 @pytest.mark.parametrize("heading", [0.0, 37.0, 90.0, 211.5])
