@@ -13,14 +13,12 @@ Run: .venv/bin/python benchmarks/retrack.py CATALOG FLIGHT... [--variant search_
      [--runtime openvino --precision bf16] [--frames-dir DIR]
 
 ``--frames-dir`` also writes each flight's frames per variant, one CSV row a frame
-(``FLIGHT--VARIANT.csv``, the fields of :class:`localize.track.FrameTrack`), to compare them frame by frame.
+(``FLIGHT--VARIANT.csv``, as ``dus track`` writes its ``track.csv``), to compare them frame by frame.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
-import dataclasses
 import json
 import sys
 import time
@@ -37,16 +35,6 @@ def variant_arg(text: str) -> dict:
         key, _, value = part.partition("=")
         out[key.strip()] = None if value.strip().lower() == "none" else json.loads(value)
     return out
-
-
-def write_frames(path: Path, frames: list) -> None:
-    """One CSV row a tracked frame (:class:`localize.track.FrameTrack`'s fields)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    rows = [dataclasses.asdict(f) for f in frames]
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else ["frame"])
-        w.writeheader()
-        w.writerows(rows)
 
 
 def main() -> None:
@@ -68,6 +56,7 @@ def main() -> None:
     from localize.flight import read_flight
     from localize.loop import track_flight
     from localize.track import TrackOptions, summarize
+    from localize.trackreport import track_csv
 
     cat = DistrictCatalog.open(args.catalog)
     backbone = load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"], runtime=args.runtime,
@@ -84,8 +73,9 @@ def main() -> None:
                 frames = track_flight(flight, locators, TrackOptions(**over))
                 took = time.perf_counter() - t0
             tracked[name].append(frames)
-            if args.frames_dir:
-                write_frames(args.frames_dir / f"{folder.name}--{name}.csv", frames)
+            if args.frames_dir:  # as dus track writes its track.csv (localize.trackreport.read_track_csv reads it)
+                args.frames_dir.mkdir(parents=True, exist_ok=True)
+                (args.frames_dir / f"{folder.name}--{name}.csv").write_text(track_csv(frames))
             print(json.dumps({"flight": folder.name, "variant": name, **track_row(summarize(frames), took)}),
                   flush=True)
     print(json.dumps({"runtime": args.runtime, "precision": args.precision,

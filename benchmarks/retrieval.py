@@ -14,7 +14,8 @@
 process: ``--methods`` (default: ``baseline`` = torch fp32 with every pose given the network,
 the search before issue 27; ``fast`` = OpenVINO bf16 with the poses pruned by the structure
 correlation and, when the heading is unknown, the best candidates verified by the ground beyond
-the window, :mod:`localize.context`; ``fast-no-context`` the same without that), on ``--data`` (``naip``: the 2010 map as reference, 2020 as query, 500 m windows;
+the window, :mod:`localize.context`; ``fast-no-context`` the same without that), on ``--data``
+(``naip``: the 2010 map as reference, 2020 as query, 500 m windows;
 ``joplin``: pre-tornado reference, post-tornado query on its grid, 100 m windows; ``synthetic``:
 heliopolis at ``--size``), ``--queries`` per seed of ``--seeds`` (the baseline on
 ``--baseline-seeds`` only, it is slow). Each method's row: seconds per query (mean, median),

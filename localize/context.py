@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from rasterio.windows import Window
 
+from .refine import unit_cells
 from .views import turned_square
 
 #: Cells beyond the window that must lie on the disc and the map for a context to be measured.
@@ -91,8 +92,6 @@ def ring_cosine(query: torch.Tensor, reference: torch.Tensor, counted: np.ndarra
     bool; None when fewer than :data:`MIN_CONTEXT_CELLS` count."""
     if int(counted.sum()) < MIN_CONTEXT_CELLS:
         return None
-    q = query / query.norm(dim=0, keepdim=True).clamp_min(1e-6)
-    r = reference / reference.norm(dim=0, keepdim=True).clamp_min(1e-6)
-    cos = (q * r).sum(0).numpy()
+    cos = (unit_cells(query) * unit_cells(reference)).sum(0).numpy()
     value = float(cos[counted].mean())
     return value if math.isfinite(value) else None

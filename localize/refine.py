@@ -60,8 +60,7 @@ class RefineCodec:
         f = torch.as_tensor(np.asarray(fmap, np.float32) if not isinstance(fmap, torch.Tensor) else fmap).float()
         c, h, w = f.shape
         z = torch.from_numpy(self.proj).T @ (f.reshape(c, -1) - torch.from_numpy(self.mean)[:, None])
-        z = z / z.norm(dim=0, keepdim=True).clamp_min(1e-6)
-        return z.reshape(-1, h, w)
+        return unit_cells(z).reshape(-1, h, w)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         return {"mean": self.mean, "proj": self.proj}
@@ -235,6 +234,11 @@ def fine_tap(fine_scale: float, taps: tuple[str, ...] | None = None) -> str:
 
 
 @torch.no_grad()
+def unit_cells(f: torch.Tensor) -> torch.Tensor:
+    """A map's cells (C, ...) scaled to unit length along C (a zero cell stays near zero)."""
+    return f / f.norm(dim=0, keepdim=True).clamp_min(1e-6)
+
+
 def fine_search(backbone, ref, query: torch.Tensor, col: float, row: float, scale: float,
                 margin_px: float, tap: str, weight: torch.Tensor | None = None) -> Match | None:
     """The fine stage: the query's ``tap`` map (C, h, w), L2-normalised per cell, slid over the
@@ -254,7 +258,7 @@ def fine_search(backbone, ref, query: torch.Tensor, col: float, row: float, scal
     if valid.mean() < MIN_VALID:
         return None
     f = backbone.features(torch.from_numpy(rgb)[None], tap)[0]
-    f = f / f.norm(dim=0, keepdim=True).clamp_min(1e-6)
+    f = unit_cells(f)
     query, count = _weighted(query, weight)
     p = find_peak(correlate(f, query) / count)
     return Match(col=c0 + p.col * cell, row=r0 + p.row * cell, peak=p.value, margin=0.0, border=p.border)

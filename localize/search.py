@@ -44,7 +44,7 @@ from .backbones import Backbone
 from .context import context_view, map_context, query_context, ring_cosine
 from .errors import QueryError, StoreError
 from .featurestore import FeatureStore
-from .refine import check_fine_scale, fine_search, fine_tap, parabola_offset
+from .refine import check_fine_scale, fine_search, fine_tap, parabola_offset, unit_cells
 from .registry import FINE_ROLE, REFINE_ROLE
 from .structure import CELLS_PER_WINDOW, query_template
 from .views import Pose, covers, share_on_image, shifted_view, to_network
@@ -320,12 +320,11 @@ class DistrictSearch:
         self.taps = (store.meta.tap, self.refine_tap, *own) if self.refine_tap else (store.meta.tap,)
         headings = sorted({p.heading_deg for p in self.poses})
         scales = sorted({p.scale for p in self.poses})
-        self._heading_step = (min((b - a) % 360 for a, b in zip(headings, headings[1:] + headings[:1]))
-                              if len(headings) > 1 else 0.0)
+        gaps = [(b - a) % 360 for a, b in zip(headings, headings[1:] + headings[:1])] if len(headings) > 1 else []
+        self._heading_step = min(gaps, default=0.0)
         self._scale_step = scales[1] - scales[0] if len(scales) > 1 else 0.0
         #: every heading searched (before pruning): look-alikes at other headings are the risk
-        self.whole_circle = len(headings) > 1 and max(
-            (b - a) % 360 for a, b in zip(headings, headings[1:] + headings[:1])) <= CIRCLE_STEP_DEG
+        self.whole_circle = bool(gaps) and max(gaps) <= CIRCLE_STEP_DEG
 
     def fits(self, p: Pose) -> bool:
         """Whether the image holds the store's window at pose ``p``."""
@@ -580,49 +579,37 @@ class DistrictSearch:
         best.scale = float(best.scale * stretch)
         return True
 
-    def context(self, found: list[Candidate]) -> int:
+    def context(self, found: list[Candidate]) -> None:
         """The best ``context_top`` refined candidates by support gain :data:`CONTEXT_WEIGHT` times
         their context: the image turned north-up at the candidate's pose and the reference map about
-        it, as wide as the image's disc, through the store's tap; the cosine of their cells beyond the window and on both (see
-        :mod:`localize.context`). Nothing without a reference map or when the image's disc reaches
-        too little past the window, nor for a window cut off the image's centre (:meth:`edges`:
-        its own cells lie on that ground already). Returns the candidates measured."""
+        it, as wide as the image's disc, through the store's tap; the cosine of their cells beyond
+        the window and on both (see :mod:`localize.context`). Nothing without a reference map or
+        when the image's disc reaches too little past the window, nor for a window cut off the
+        image's centre (:meth:`edges`: its own cells lie on that ground already)."""
         ref, st = self.reference_map, self.store
         if ref is None or not self.options.context_top:
-            return 0
+            return
         g, tap = st.grid, st.meta.tap
         top = sorted((c for c in found if c.offset_px is None), key=lambda c: -c.support)[:self.options.context_top]
-        window_m = g.window_px * st.gsd_m
-        views = {}
+        by_scale: dict[float, list[Candidate]] = {}
         for c in top:
-            v = context_view(self.image.shape, self.gsd_m * c.scale, window_m, g.input_px,
-                             self.backbone.taps[tap].stride)
-            if v is not None:
-                views[id(c)] = v
-        top = [c for c in top if id(c) in views]
-        if not top:
-            return 0
-        poses = {}  # the image's view at each pose, shared by the candidates there
-        for c in top:
-            poses.setdefault((c.heading_deg, c.scale), query_context(self.image, self.gsd_m * c.scale, c.heading_deg,
-                                                                    views[id(c)]))
-        maps = [map_context(ref, (c.centred_px[0] + g.window_px / 2, c.centred_px[1] + g.window_px / 2), st.gsd_m,
-                            views[id(c)]) for c in top]
-        keys = list(poses)
-        # one batch per view size (candidates' scales may differ)
-        images = [poses[k] for k in keys] + [m[0] for m in maps]
-        feats: list[torch.Tensor] = [None] * len(images)  # type: ignore[list-item]
-        for size in {im.shape[0] for im in images}:
-            idx = [i for i, im in enumerate(images) if im.shape[0] == size]
-            f = self.features(np.stack([images[i] for i in idx]), (tap,))[tap]
-            for i, fi in zip(idx, f):
-                feats[i] = fi
-        for k, (c, (_, on_map)) in enumerate(zip(top, maps)):
-            q = feats[keys.index((c.heading_deg, c.scale))]
-            c.context = ring_cosine(q, feats[len(keys) + k], views[id(c)].ring & on_map)
-            if c.context is not None:
-                c.support += CONTEXT_WEIGHT * c.context
-        return len(top)
+            by_scale.setdefault(c.scale, []).append(c)
+        # a view size and a batch per scale: the image at each heading, the map about each place
+        for scale, group in by_scale.items():
+            view = context_view(self.image.shape, self.gsd_m * scale, g.window_px * st.gsd_m, g.input_px,
+                                self.backbone.taps[tap].stride)
+            if view is None:
+                continue
+            headings = list(dict.fromkeys(c.heading_deg for c in group))  # candidates at one pose share its view
+            maps = [map_context(ref, (c.centred_px[0] + g.window_px / 2, c.centred_px[1] + g.window_px / 2),
+                                st.gsd_m, view) for c in group]
+            images = [query_context(self.image, self.gsd_m * scale, h, view) for h in headings] + [m[0] for m in maps]
+            feats = self.features(np.stack(images), (tap,))[tap]
+            for k, (c, (_, on_map)) in enumerate(zip(group, maps)):
+                c.context = ring_cosine(feats[headings.index(c.heading_deg)], feats[len(headings) + k],
+                                        view.ring & on_map)
+                if c.context is not None:
+                    c.support += CONTEXT_WEIGHT * c.context
 
     def fine(self, best: Candidate, own: torch.Tensor | None = None, reuse: bool = False) -> None:
         """Metres: the best candidate's position from :attr:`fine_tap` maps of the query at its
@@ -644,7 +631,7 @@ class DistrictSearch:
         else:
             q = self.features(cut[0][None] if cut is not None else self.views([pose], size), (tap,))[tap][0]
         weight = _cell_weights(cut[1], tuple(q.shape[1:])) if cut is not None else None
-        q = q / q.norm(dim=0, keepdim=True).clamp_min(1e-6)
+        q = unit_cells(q)
         m = fine_search(self.backbone, ref, q, best.col, best.row, g.scale * size / g.input_px,
                         2 * self.store.reference.cell_px, tap, weight)
         if m is not None and not m.border:

@@ -102,9 +102,7 @@ def to_network(image: np.ndarray, gsd_m: float, store: Windowed, heading_deg: fl
         if c <= min(h, w) and (h - c) % 2 == 0 and (w - c) % 2 == 0:
             r0, c0 = (h - c) // 2, (w - c) // 2
             return cv2.resize(image[r0:r0 + c, c0:c0 + c], (size, size), interpolation=cv2.INTER_AREA)
-    image, m = _affine(image, gsd_m, store, heading_deg, size, (0.0, 0.0))
-    return cv2.warpAffine(image, m, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                          borderMode=cv2.BORDER_REFLECT)
+    return turned_square(image, gsd_m, heading_deg, g.window_px * store.gsd_m, size)
 
 
 def shifted_view(image: np.ndarray, gsd_m: float, store: Windowed, heading_deg: float | None,
