@@ -99,3 +99,12 @@ def test_unknown_heading_weighs_the_ground_beyond_the_window(heliopolis, vgg, tm
     assert geodesic_m(lon, lat, best.lon, best.lat) <= 25.0  # the query map is drawn 4.3 m off
     assert best.context is not None and best.context == max(c.context for c in measured)
     assert math.isclose(best.heading_deg % 360, 90.0, abs_tol=5.0)
+
+
+def test_a_negative_context_top_is_refused():
+    from localize.errors import QueryError
+    from localize.search import SearchOptions
+
+    with pytest.raises(QueryError, match="context_top must be at least 0, got -1"):
+        SearchOptions(context_top=-1)
+    assert SearchOptions(context_top=0).context_top == 0
