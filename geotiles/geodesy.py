@@ -55,6 +55,21 @@ def geodesic_m(lon1, lat1, lon2, lat2) -> np.ndarray:
     return np.asarray(GEOD.inv(lon1, lat1, lon2, lat2)[2], np.float64)
 
 
+def ground_jacobian(crs: Any, lon: float, lat: float, step_m: float = 10.0) -> np.ndarray:
+    """Map-CRS units per ground metre at (lon, lat): a (2, 2) array whose first column is the map's
+    (x, y) change for a metre east, its second for a metre north (geodesic, WGS84; central
+    differences ``step_m`` either side). It holds what a single scale factor cannot: a geographic
+    CRS's degrees, unequal east and north (1 / cos(lat)), and a projection's grid north turned off
+    true north (a UTM zone's convergence)."""
+    cols = []
+    for az in (90.0, 0.0):
+        lon1, lat1, _ = GEOD.fwd(lon, lat, az, step_m)
+        lon0, lat0, _ = GEOD.fwd(lon, lat, az + 180.0, step_m)
+        x, y = from_lonlat(crs, [lon0, lon1], [lat0, lat1])
+        cols.append([(float(x[1]) - float(x[0])) / (2 * step_m), (float(y[1]) - float(y[0])) / (2 * step_m)])
+    return np.array(cols, np.float64).T
+
+
 def pixel_gsd_m(crs: Any, transform, col: float, row: float) -> float:
     """True ground metres per pixel at pixel (col, row) of a raster: the mean of the geodesic
     lengths of one pixel step along the columns and along the rows."""

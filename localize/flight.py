@@ -42,7 +42,7 @@ import cv2
 import numpy as np
 
 from geotiles.files import atomic_write_text, dumps_json, temp_path
-from geotiles.geodesy import GEOD, feature_collection, from_lonlat, point_feature
+from geotiles.geodesy import GEOD, feature_collection, from_lonlat, ground_jacobian, point_feature
 from geotiles.maps import DistrictMap
 from geotiles.quantities import check_quantity
 
@@ -475,9 +475,11 @@ class FrameRenderer:
         from rasterio.windows import Window
 
         x0, y0 = (float(v) for v in from_lonlat(m.crs, pose.lon, pose.lat))
-        k = abs(m.transform.a) / m.gsd_m  # map units per ground metre (the map's scale factor here)
+        # ground metres east/north -> map units about the pose: a geographic map's degrees differ
+        # east and north, a projected map's grid north is turned off true north
+        j = ground_jacobian(m.crs, pose.lon, pose.lat)
         to_px = np.array(list(~m.transform)[:6] + [0, 0, 1], np.float64).reshape(3, 3)
-        frame_to_map = to_px @ np.array([[k, 0, x0], [0, k, y0], [0, 0, 1]]) @ ground
+        frame_to_map = to_px @ np.array([[j[0, 0], j[0, 1], x0], [j[1, 0], j[1, 1], y0], [0, 0, 1]]) @ ground
         corners = np.array([[0, 0, 1], [s, 0, 1], [0, s, 1], [s, s, 1]], np.float64) @ frame_to_map.T
         corners = corners[:, :2] / corners[:, 2:]
         (c0, r0), (c1, r1) = corners.min(0) - 2, corners.max(0) + 2

@@ -148,6 +148,37 @@ def test_frames_show_the_map_at_the_pose(tmp_path):
     assert shift(east, want)[1] < 0.1
 
 
+def test_a_geographic_map_renders_the_ground_as_a_projected_one(tmp_path):
+    """A frame drawn from the same ground held in degrees (EPSG:4326, square in degrees, so 1.15
+    times longer east-west than north-south at 30 N) is the frame drawn from the projected map:
+    the renderer steps true metres in each map's own CRS (geotiles.geodesy.ground_jacobian)."""
+    from rasterio.warp import Resampling, calculate_default_transform, reproject
+
+    src = make_map(tmp_path / "m.tif", 1000, 1000, seed=5,
+                   data=cv2.resize(np.random.default_rng(5).integers(0, 255, (3, 125, 125), np.uint8)
+                                   .transpose(1, 2, 0), (1000, 1000), interpolation=cv2.INTER_CUBIC).transpose(2, 0, 1))
+    geo = tmp_path / "geo.tif"
+    with rasterio.open(src) as ds:
+        t, w, h = calculate_default_transform(ds.crs, "EPSG:4326", ds.width, ds.height, *ds.bounds)
+        assert abs(t.a) == pytest.approx(abs(t.e))  # square degrees: not square on the ground
+        with rasterio.open(geo, "w", driver="GTiff", width=w, height=h, count=3, dtype="uint8", crs="EPSG:4326",
+                           transform=t) as out:
+            for b in (1, 2, 3):
+                reproject(rasterio.band(ds, b), rasterio.band(out, b), resampling=Resampling.bilinear)
+    cam = Camera(altitude_m=150, fov_deg=60, size_px=256)
+    with DistrictMap(src) as m:
+        lon, lat = (float(v) for v in m.lonlat(500, 500))
+    frames = []
+    for path in (src, geo):
+        with DistrictMap(path) as m:
+            frames.append(FrameRenderer({"m": m}, cam).render(FramePose(0, 0, lon, lat, 150.0, 35.0), Faults.none(),
+                                                              np.random.default_rng(0))[0])
+    a, b = (cv2.cvtColor(f, cv2.COLOR_RGB2GRAY).astype(np.float64) for f in frames)
+    (dx, dy), response = cv2.phaseCorrelate(a, b)
+    assert math.hypot(dx, dy) < 1.0 and response > 0.3
+    assert np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.9
+
+
 def test_fly_writes_a_flight_folder(tmp_path):
     a = make_map(tmp_path / "a.tif", 900, 900, seed=1)
     with DistrictMap(a) as m:

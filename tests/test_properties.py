@@ -7,6 +7,7 @@ import json
 import math
 
 import numpy as np
+import pytest
 from affine import Affine
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -49,6 +50,27 @@ def test_sampled_windows_lie_inside_and_are_valid_enough(case):
     assert len(grid) == (((h - window) // stride) + 1) * (((w - window) // stride) + 1) and grid.skipped == 0
     share = valid_share(valid, grid.positions, window)
     assert ((share >= 0) & (share <= 1 + 1e-9)).all()
+
+
+@SETTINGS
+@given(st.sampled_from(["EPSG:3857", "EPSG:32636", "EPSG:4326"]), st.floats(30.5, 35.5), st.floats(-60, 70),
+       st.floats(-300, 300), st.floats(-300, 300))
+def test_ground_jacobian_steps_true_metres(crs, lon, lat, east_m, north_m):
+    """A ground step of (east, north) metres taken through ground_jacobian in the map's CRS lands that
+    far and in that direction on the ellipsoid: degrees (unequal east and north), Web Mercator's
+    scale and a UTM zone's turned grid alike."""
+    from geotiles.geodesy import GEOD, from_lonlat, ground_jacobian, to_lonlat
+
+    x0, y0 = (float(v) for v in from_lonlat(crs, lon, lat))
+    dx, dy = ground_jacobian(crs, lon, lat) @ [east_m, north_m]
+    lon1, lat1 = (float(v) for v in to_lonlat(crs, x0 + dx, y0 + dy))
+    az, _, dist = GEOD.inv(lon, lat, lon1, lat1)
+    want = math.hypot(east_m, north_m)
+    assert dist == pytest.approx(want, rel=1e-3, abs=0.01)
+    if want > 1:
+        a = math.radians(az)
+        assert dist * math.sin(a) == pytest.approx(east_m, abs=1e-3 * want + 0.01)
+        assert dist * math.cos(a) == pytest.approx(north_m, abs=1e-3 * want + 0.01)
 
 
 @SETTINGS
