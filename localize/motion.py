@@ -51,6 +51,7 @@ class _View:
     grey: np.ndarray  # (VIEW_PX, VIEW_PX) float32, north-up
     gsd_m: float  # ground metres per view pixel
     frame_gsd_m: float  # ground metres per frame pixel
+    turn_deg: float = 0.0  # the correction its heading was given (see MotionEstimator.step)
 
 
 class MotionEstimator:
@@ -72,19 +73,26 @@ class MotionEstimator:
         self._last = None
 
     def step(self, image: np.ndarray, heading_deg: float | None, gsd_m: float, heading_sigma_deg: float,
-             scale_sigma: float) -> Motion | None:
+             scale_sigma: float, turn_deg: float = 0.0) -> Motion | None:
         """The motion from the previous frame to ``image`` (RGB uint8), whose top points to
         ``heading_deg`` (None: unknown, no motion) and whose pixels are ``gsd_m`` ground metres;
         the heading is known to ``heading_sigma_deg`` and the scale to the fraction
-        ``scale_sigma``. None for the first frame and wherever no motion is measured."""
-        view = None if heading_deg is None else _north_up(image, heading_deg, gsd_m)
+        ``scale_sigma``. ``turn_deg``: the correction taken off the compass to give
+        ``heading_deg``; where it changed since the previous frame, that frame's view is turned
+        by the change first, so the two views differ by the compass's own turn between them
+        (a calibration that moves by degrees between two frames would else turn one view
+        against the other, and phase correlation finds no true peak between turned views).
+        None for the first frame and wherever no motion is measured."""
+        view = None if heading_deg is None else _north_up(image, heading_deg, gsd_m, turn_deg)
         last, self._last = self._last, view
         if view is None or last is None or min(float(view.grey.std()), float(last.grey.std())) < MIN_CONTRAST:
             return None
         grey = last.grey
-        if abs(last.gsd_m / view.gsd_m - 1) > 0.02:  # the altitude changed: bring the last view to this scale
-            k = last.gsd_m / view.gsd_m
-            m = cv2.getRotationMatrix2D(((VIEW_PX - 1) / 2, (VIEW_PX - 1) / 2), 0.0, k)
+        k, turn = last.gsd_m / view.gsd_m, view.turn_deg - last.turn_deg
+        if abs(k - 1) > 0.02 or abs(turn) > 0.05:  # the altitude or the correction changed: bring the last view to this one's
+            # the last view was turned north-up by (compass - its correction): turning it by the
+            # correction's change gives it this frame's correction (OpenCV's positive angle is counter-clockwise)
+            m = cv2.getRotationMatrix2D(((VIEW_PX - 1) / 2, (VIEW_PX - 1) / 2), turn, k if abs(k - 1) > 0.02 else 1.0)
             grey = cv2.warpAffine(grey, m, (VIEW_PX, VIEW_PX), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
         (dx, dy), response = cv2.phaseCorrelate(grey, view.grey, self._window)
         if not (math.isfinite(dx) and math.isfinite(dy)) or response < MIN_RESPONSE:
@@ -106,7 +114,7 @@ class MotionEstimator:
         return Motion(float(d[0]), float(d[1]), cov, float(response))
 
 
-def _north_up(image: np.ndarray, heading_deg: float, gsd_m: float) -> _View:
+def _north_up(image: np.ndarray, heading_deg: float, gsd_m: float, turn_deg: float = 0.0) -> _View:
     """The centred square of ``image`` that stays inside it at any heading, turned north-up, grey,
     :data:`VIEW_PX` across."""
     grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
@@ -122,4 +130,4 @@ def _north_up(image: np.ndarray, heading_deg: float, gsd_m: float) -> _View:
     m = cv2.getRotationMatrix2D((c, c), -heading_deg, 1.0)
     m[:, 2] += (VIEW_PX - full) / 2
     turned = cv2.warpAffine(small, m, (VIEW_PX, VIEW_PX), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-    return _View(turned, gsd_m * side / full, gsd_m)
+    return _View(turned, gsd_m * side / full, gsd_m, turn_deg)

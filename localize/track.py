@@ -477,7 +477,7 @@ class Tracker:
         turn, scale = self.correction_sigma
         sigmas = (max(LEAST_TURN_DEG, math.degrees(turn)), max(LEAST_SCALE, scale))
         heading = None if heading_deg is None else (heading_deg - math.degrees(np.angle(c))) % 360.0
-        m = self.motion.step(image, heading, gsd_m * abs(c), *sigmas)
+        m = self.motion.step(image, heading, gsd_m * abs(c), *sigmas, turn_deg=math.degrees(np.angle(c)))
         if m is None:
             self.odometry_pairs.clear()  # the odometry has a gap: start the pairs again
         else:

@@ -46,6 +46,23 @@ def test_motion_measures_the_ground_shift_in_metres(heading_deg):
     assert est.step(flat, heading_deg, 1.0, 2.0, 0.02) is None
 
 
+def test_motion_holds_when_the_heading_correction_changes():
+    """The compass reads 6 degrees off; between two frames the tracker's correction for it moves
+    from 0 to the truth (a calibration fitted afresh). The views are turned alike (the last one by
+    the correction's change), so the motion is still the true 12 m east and 7 m north; turned by
+    the two corrections each, the views would differ by 6 degrees and the motion be lost or wrong."""
+    ground, bias = _texture(0), 6.0
+    frames = [_frame(ground, 0, 0, 40.0), _frame(ground, 12, 7, 40.0)]
+    est = MotionEstimator()
+    est.step(frames[0], 40.0 + bias, 1.0, 2.0, 0.02, turn_deg=0.0)
+    m = est.step(frames[1], 40.0, 1.0, 2.0, 0.02, turn_deg=bias)
+    assert m is not None and abs(m.east_m - 12) < 0.5 and abs(m.north_m - 7) < 0.5, m
+    est.reset()
+    est.step(frames[0], 40.0 + bias, 1.0, 2.0, 0.02)  # no correction given: the two views turned 6 degrees apart
+    m = est.step(frames[1], 40.0, 1.0, 2.0, 0.02)
+    assert m is None or math.hypot(m.east_m - 12, m.north_m - 7) > 0.5
+
+
 def test_lost_frames_have_no_position_and_errors_are_geodesic(demo_flight):
     """Only a tracking frame has a Point; every other frame's feature has no geometry, its answer
     in the properties. Each error_m is the geodesic distance, computed here with pyproj from
