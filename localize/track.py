@@ -50,7 +50,7 @@ import math
 import time
 from collections import Counter, deque
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 from pyproj import Transformer
@@ -65,6 +65,7 @@ from .perspective import MAX_OFF_NADIR_DEG, nadir_view
 from .queries import gsd_from_camera
 from .refine import check_fine_scale
 from .search import Candidate
+from .views import Pose
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -143,6 +144,12 @@ class TrackOptions:
         A lost track bounds where the drone can be found again only if it had this many fixes.
     hypotheses, hypothesis_s:
         The most hypotheses kept, and how long one lasts without an answer agreeing (s).
+    context_fix, context_sure:
+        A near answer less confident than ``context_sure`` is no fix when the frame's ground
+        beyond the store's window agrees with the map about it less than ``context_fix`` (the
+        cosine of :meth:`localize.search.DistrictSearch.context`; None: never asked). On NAIP
+        the answers within 17 m of the truth scored 0.23-0.34 and those 20-89 m off 0.19-0.21;
+        the synthetic city's true answers about 0.65 (docs/results.md, Flights).
     forget_s:
         After a track is lost, new answers must lie within the speed limit's reach of where it
         was, for this long (s).
@@ -180,6 +187,8 @@ class TrackOptions:
     established_fixes: int = 10
     hypotheses: int = 8
     hypothesis_s: float = 15.0
+    context_fix: float | None = 0.22
+    context_sure: float = 0.7
     forget_s: float = 120.0
     motion: bool = True
     shift_sigma_px: float = 1.5
@@ -625,7 +634,7 @@ class Tracker:
         if self._counts(answer, opt.fix_confidence):
             z = self._xy(answer.lon, answer.lat)
             sigma = self.answer_sigma_m(answer)
-            if self.track.gate(z, sigma) <= GATE:
+            if self.track.gate(z, sigma) <= GATE and not self._out_of_context(image, gsd_m, answer):
                 self.track.update(z, sigma)
                 fix = True
                 if not self.probation:  # the biases are learnt from a track that has shown itself
@@ -686,6 +695,19 @@ class Tracker:
             self.hypotheses = []
             return "search", False, best.last
         return "search", False, answer
+
+    def _out_of_context(self, image: np.ndarray, gsd_m: float, answer: Candidate) -> bool:
+        """Whether an unsure near answer's ground beyond the window disagrees with the map about it
+        (see ``context_fix``); False when not asked, or when the frame reaches too little past
+        the window for a context."""
+        opt = self.opt
+        if opt.context_fix is None or (answer.confidence or 0.0) >= opt.context_sure or answer.heading_deg is None:
+            return False
+        s = self.loc.search(self.loc.stores[answer.district], image, gsd_m * self.altitude_scale,
+                            [Pose(answer.heading_deg % 360.0)])
+        c = replace(answer)
+        s.context([c])
+        return c.context is not None and c.context < opt.context_fix
 
     def answer_sigma_m(self, answer: Candidate) -> float:
         """An answer's standard error (m): ``fix_sigma_m`` at confidence 1, growing as the

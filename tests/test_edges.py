@@ -114,3 +114,27 @@ def test_a_new_track_searches_either_side_of_an_unlearnt_compass(edge_store, hel
         learnt.probation, learnt.heading_fixes = 0, 5
         _, fix, _ = learnt._tracking_step(image, gsd, 11.0, 1.0)
         assert not fix
+
+
+def test_an_unsure_fix_whose_surroundings_disagree_is_refused(edge_store, heliopolis, vgg):
+    """A near answer below ``context_sure`` is no fix when the frame's ground beyond the store's
+    window disagrees with the map about it (``TrackOptions.context_fix``): the true frame agrees,
+    the same window amid bare ground does not; a sure answer is not asked."""
+    from dataclasses import replace
+
+    from localize.track import Tracker, TrackOptions, _Filter
+
+    image, gsd, (lon, lat) = _frame(heliopolis, CUT + 270, 380)
+    pasted = np.full_like(image, 150)  # bare ground about it, as dus fly paints where no map covers
+    h = image.shape[0] // 2
+    pasted[h - 150:h + 150, h - 150:h + 150] = image[h - 150:h + 150, h - 150:h + 150]  # the store's window
+    with FeatureStore(edge_store) as st, Locator([st], vgg, refine=True) as loc:
+        t = Tracker(loc, TrackOptions(context_fix=0.22))
+        t.track = _Filter(t._xy(lon, lat), np.zeros(2), 5.0, 1.0)
+        answer = loc.near(image, gsd, 0.0, st.district, lon, lat, 30.0)
+        assert answer is not None and answer.offset_px is None and geodesic_m(lon, lat, answer.lon, answer.lat) < 6
+        unsure = replace(answer, confidence=0.6)
+        assert not t._out_of_context(image, gsd, unsure)
+        assert t._out_of_context(pasted, gsd, unsure)
+        assert not t._out_of_context(pasted, gsd, replace(answer, confidence=0.8))
+        assert not Tracker(loc, TrackOptions(context_fix=None))._out_of_context(pasted, gsd, unsure)
