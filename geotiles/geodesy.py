@@ -70,14 +70,27 @@ def ground_jacobian(crs: Any, lon: float, lat: float, step_m: float = 10.0) -> n
     return np.array(cols, np.float64).T
 
 
-def pixel_gsd_m(crs: Any, transform, col: float, row: float) -> float:
-    """True ground metres per pixel at pixel (col, row) of a raster: the mean of the geodesic
-    lengths of one pixel step along the columns and along the rows."""
+def pixel_steps_m(crs: Any, transform, col: float, row: float) -> tuple[float, float]:
+    """The geodesic lengths (m) of one pixel step along the columns and along the rows at pixel
+    (col, row) of a raster: equal where its pixels are square on the ground, not in degrees
+    (EPSG:4326: the column step is cos(lat) times the row step)."""
     x0, y0 = transform @ (col, row)
     lon, lat = to_lonlat(crs, [x0, x0 + transform.a, x0 + transform.b], [y0, y0 + transform.d, y0 + transform.e])
     ew = GEOD.inv(lon[0], lat[0], lon[1], lat[1])[2]
     ns = GEOD.inv(lon[0], lat[0], lon[2], lat[2])[2]
-    return 0.5 * (ew + ns)
+    return float(ew), float(ns)
+
+
+def pixel_gsd_m(crs: Any, transform, col: float, row: float) -> float:
+    """True ground metres per pixel at pixel (col, row) of a raster: the mean of the geodesic
+    lengths of one pixel step along the columns and along the rows."""
+    return 0.5 * sum(pixel_steps_m(crs, transform, col, row))
+
+
+def utm_epsg(lon: float, lat: float) -> int:
+    """The EPSG code of the WGS84 UTM zone holding (lon, lat) (326NN north, 327NN south)."""
+    zone = min(int((lon + 180.0) // 6.0) + 1, 60)
+    return (32600 if lat >= 0 else 32700) + zone
 
 
 # -- GeoJSON (RFC 7946) ---------------------------------------------------------

@@ -57,6 +57,9 @@ def inputs(tmp_path_factory, vgg):
         ds.write(np.full((3, 64, 64), 100, np.uint8))
     p["nogeo.tif"] = d / "nogeo.tif"
     p["tiny.tif"] = make_map(d / "tiny.tif", 1, 1, mask="none")
+    # square in degrees at 30 N: 0.96 m wide and 1.11 m tall on the ground
+    p["degrees.tif"] = make_map(d / "degrees.tif", 256, 256, seed=4, crs="EPSG:4326", origin=(31.3, 30.06), res=1e-5,
+                                mask="none")
     p["badtag.tif"] = make_map(d / "badtag.tif", 160, 160, mask="none")  # a halo tag no halo writes
     with rasterio.open(p["badtag.tif"], "r+") as ds:
         ds.update_tags(DUS_DISTRICT_WINDOW="0 0 wide")
@@ -260,6 +263,8 @@ CASES = {
                                 "corrupt.tif"),
     "catalog-add-map-nogeo": (["catalog", "add", "x", "-c", "{catalog}", "--reference", "{nogeo.tif}", "--query", "{map2}"],
                               "georeferencing"),
+    "catalog-add-reference-in-degrees": (["catalog", "add", "x", "-c", "{catalog}", "--reference", "{degrees.tif}",
+                                          "--query", "{map2}"], "gdalwarp -t_srs EPSG:32636"),
     "catalog-init-exists": (["catalog", "init", "-c", "{catalog}", "--preset", "synthetic7"], "already"),
     "catalog-list-corrupt": (["catalog", "list", "-c", "{broken-catalog}"], "damaged"),
     "build-catalog-corrupt": (["build", "-c", "{broken-catalog}"], "damaged"),
