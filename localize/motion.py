@@ -89,9 +89,9 @@ class MotionEstimator:
             return None
         grey = last.grey
         k, turn = last.gsd_m / view.gsd_m, view.turn_deg - last.turn_deg
-        if abs(k - 1) > 0.02 or abs(turn) > 0.05:  # the altitude or the correction changed: bring the last view to this one's
+        if abs(k - 1) > 0.02 or abs(turn) > 0.05:  # the altitude or the correction changed
             # the last view was turned north-up by (compass - its correction): turning it by the
-            # correction's change gives it this frame's correction (OpenCV's positive angle is counter-clockwise)
+            # correction's change gives it this frame's (OpenCV's positive angle is counter-clockwise)
             m = cv2.getRotationMatrix2D(((VIEW_PX - 1) / 2, (VIEW_PX - 1) / 2), turn, k if abs(k - 1) > 0.02 else 1.0)
             grey = cv2.warpAffine(grey, m, (VIEW_PX, VIEW_PX), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
         (dx, dy), response = cv2.phaseCorrelate(grey, view.grey, self._window)
