@@ -233,12 +233,12 @@ def fine_tap(fine_scale: float, taps: tuple[str, ...] | None = None) -> str:
     return fit[0]
 
 
-@torch.no_grad()
 def unit_cells(f: torch.Tensor) -> torch.Tensor:
     """A map's cells (C, ...) scaled to unit length along C (a zero cell stays near zero)."""
     return f / f.norm(dim=0, keepdim=True).clamp_min(1e-6)
 
 
+@torch.no_grad()
 def fine_search(backbone, ref, query: torch.Tensor, col: float, row: float, scale: float,
                 margin_px: float, tap: str, weight: torch.Tensor | None = None) -> Match | None:
     """The fine stage: the query's ``tap`` map (C, h, w), L2-normalised per cell, slid over the

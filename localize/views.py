@@ -116,7 +116,8 @@ def shifted_view(image: np.ndarray, gsd_m: float, store: Windowed, heading_deg: 
     """
     _check(image, gsd_m)
     size = size or store.grid.input_px
-    small, m = _affine(image, gsd_m, store, heading_deg, size, shift_px)
+    shift_m = (shift_px[0] * store.gsd_m, shift_px[1] * store.gsd_m)
+    small, m = _affine(image, gsd_m, store.grid.window_px * store.gsd_m, heading_deg, size, shift_m)
     view = cv2.warpAffine(small, m, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                           borderMode=cv2.BORDER_REFLECT)
     ones = np.ones(small.shape[:2], np.uint8)
@@ -132,22 +133,9 @@ def turned_square(image: np.ndarray, gsd_m: float, heading_deg: float | None, si
     as :func:`to_network` cuts a window (area-averaged first, then turned, bilinear); what lies
     beyond the image reflects it."""
     _check(image, gsd_m)
-    small, m = _affine(image, gsd_m, _Square(_Side(side_m)), heading_deg, size, (0.0, 0.0))
+    small, m = _affine(image, gsd_m, side_m, heading_deg, size, (0.0, 0.0))
     return cv2.warpAffine(small, m, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                           borderMode=cv2.BORDER_REFLECT)
-
-
-@dataclass(frozen=True)
-class _Side:
-    window_px: float
-
-
-@dataclass(frozen=True)
-class _Square:
-    """A square of ground as :func:`_affine` takes a store's window: ``grid.window_px`` metres."""
-
-    grid: _Side
-    gsd_m: float = 1.0
 
 
 def share_on_image(shape: tuple[int, ...], gsd_m: float, store: Windowed, heading_deg: float | None,
@@ -172,14 +160,14 @@ def _check(image: np.ndarray, gsd_m: float) -> None:
         raise QueryError(f"ground sampling distance must be a positive number of metres, got {gsd_m}")
 
 
-def _affine(image: np.ndarray, gsd_m: float, store: Windowed, heading_deg: float | None, size: int,
-            shift_px: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+def _affine(image: np.ndarray, gsd_m: float, side_m: float, heading_deg: float | None, size: int,
+            shift_m: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
     """The image area-averaged towards the network scale, and the inverse map (2, 3) from network
-    px (cv2 centres) to its px of the window about the point ``shift_px`` map px from its centre."""
-    g = store.grid
+    px (cv2 centres) to its px of the north-up square of ``side_m`` ground metres about the point
+    ``shift_m`` metres (right, down) from its centre."""
     h, w = image.shape[:2]
     a = math.radians(heading_deg or 0.0)
-    crop = g.window_px * store.gsd_m / gsd_m  # query px the window spans
+    crop = side_m / gsd_m  # query px the window spans
     f = size / crop  # network px per query px
     if f < 1:
         nw, nh = max(1, round(w * f)), max(1, round(h * f))
@@ -194,7 +182,7 @@ def _affine(image: np.ndarray, gsd_m: float, store: Windowed, heading_deg: float
     cos, sin = math.cos(a), math.sin(a)
     m = np.array([[kx * cos, kx * sin, 0.0], [-ky * sin, ky * cos, 0.0]])
     cout = (size - 1) / 2
-    du, dv = (v * size / g.window_px for v in shift_px)  # the window's centre, network px from the image's
+    du, dv = (v * size / side_m for v in shift_m)  # the window's centre, network px from the image's
     m[:, 2] = [(w - 1) / 2 - (m[0, 0] + m[0, 1]) * cout + m[0, 0] * du + m[0, 1] * dv,
                (h - 1) / 2 - (m[1, 0] + m[1, 1]) * cout + m[1, 0] * du + m[1, 1] * dv]
     return image, m
