@@ -10,7 +10,7 @@ share, seconds per frame by mode) and the same pooled over the flights per varia
 are deterministic; the seconds compare only within one run.
 
 Run: .venv/bin/python benchmarks/retrack.py CATALOG FLIGHT... [--variant search_fine_scale=none]
-     [--runtime openvino --precision bf16] [--frames-dir DIR]
+     [--no-default] [--runtime openvino --precision bf16] [--frames-dir DIR]
 
 ``--frames-dir`` also writes each flight's frames per variant, one CSV row a frame
 (``FLIGHT--VARIANT.csv``, as ``dus track`` writes its ``track.csv``), to compare them frame by frame.
@@ -45,6 +45,8 @@ def main() -> None:
                     help="TrackOptions overrides tracked beside the defaults, e.g. search_fine_scale=none.")
     ap.add_argument("--runtime", default="torch", choices=["torch", "onnxruntime", "openvino"])
     ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16"])
+    ap.add_argument("--no-default", action="store_true",
+                    help="Track only the variants, not the default options beside them.")
     ap.add_argument("--frames-dir", type=Path, help="Write each flight's frames per variant as CSV here.")
     args = ap.parse_args()
 
@@ -63,7 +65,8 @@ def main() -> None:
                              precision=args.precision)
     model = classifier_path(cat)
     clf = DistrictClassifier.load(model) if model else None
-    variants = {",".join(f"{k}={v}" for k, v in over.items()) or "default": over for over in [{}, *args.variant]}
+    variants = {",".join(f"{k}={v}" for k, v in over.items()) or "default": over for over in
+                ([] if args.no_default else [{}]) + args.variant}
     tracked: dict[str, list] = {name: [] for name in variants}
     for folder in args.flights:
         flight = read_flight(folder)

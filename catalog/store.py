@@ -96,7 +96,7 @@ def local_maps_overlap(maps: dict[str, str | Path], geometry: dict | None = None
         with DistrictMap(path) as m:
             m.check_readable()
             if role == "reference":
-                _check_square_pixels(m, Path(path))
+                m.check_square_pixels(role)  # its stores' windows are square in pixels
             outlines[role] = shape(m.outline())
     ref = outlines["reference"]
     shares = {}
@@ -111,26 +111,6 @@ def local_maps_overlap(maps: dict[str, str | Path], geometry: dict | None = None
         if not shares["polygon"]:
             raise CatalogError("the district's polygon lies off the reference map: give one over the map")
     return shares
-
-
-#: How far a reference map's pixels may be from square on the ground (their column step over their
-#: row step): its stores' windows are square in pixels, and the searches take them as square in metres.
-MAX_PIXEL_ASPECT = 1.02
-
-
-def _check_square_pixels(m, path: Path) -> None:
-    """A :class:`CatalogError` for a reference map whose pixels are not square on the ground (a map
-    in degrees away from the equator), saying how to reproject it."""
-    from geotiles.geodesy import pixel_steps_m, utm_epsg
-
-    ew, ns = pixel_steps_m(m.crs, m.transform, m.width / 2, m.height / 2)
-    aspect = max(ew, ns) / min(ew, ns)
-    if aspect > MAX_PIXEL_ASPECT:
-        lon, lat = (float(v) for v in m.lonlat(m.width / 2, m.height / 2))
-        raise CatalogError(
-            f"the reference map {path.name} has pixels {ew:.2f} m wide and {ns:.2f} m tall on the ground "
-            f"({m.crs}): its stores' windows would not be square; reproject it first, e.g. "
-            f"gdalwarp -t_srs EPSG:{utm_epsg(lon, lat)} -r bilinear {path.name} reference-utm.tif")
 
 
 def common_area(maps: dict[str, str | Path], geometry: dict | None = None):

@@ -44,7 +44,7 @@ from rasterio.windows import Window
 
 from .errors import RasterError, first_line
 from .files import printable
-from .geodesy import from_lonlat, pixel_gsd_m, polygon, to_lonlat
+from .geodesy import from_lonlat, pixel_gsd_m, pixel_steps_m, polygon, to_lonlat, utm_epsg
 from .imaging import check_size
 
 #: The GeoTIFF tag of a halo map holding the district's own map within it (see :mod:`geotiles.halo`).
@@ -57,6 +57,10 @@ _EPS = 1e-6
 _BAND_ROWS = 1024
 #: The percentiles of the valid pixels a deeper-than-8-bit integer band is stretched between.
 STRETCH_PERCENTILES = (0.5, 99.5)
+#: How far a map's pixels may be from square on the ground (the longer of their geodesic column and
+#: row steps over the shorter) for windows cut square in pixels to be square in metres, as the
+#: stores and the searches take them.
+MAX_PIXEL_ASPECT = 1.02
 #: The longest side of the overview the stretch is computed from.
 _STATS_PX = 1024
 _INT_TYPES = ("uint16", "int16", "uint32", "int32")
@@ -270,6 +274,20 @@ class DistrictMap:
     def gsd_m(self) -> float:
         """True ground metres per pixel at the map's centre (geodesic, WGS84)."""
         return self.georef.gsd_m(self.width / 2, self.height / 2)
+
+    def check_square_pixels(self, role: str) -> None:
+        """A :class:`RasterError` where the map's pixels are not square on the ground at its centre
+        (more than :data:`MAX_PIXEL_ASPECT`; a map in degrees away from the equator: in EPSG:4326
+        a pixel is cos(latitude) as wide as it is tall), saying how to reproject it; ``role``
+        names the map in the message."""
+        ew, ns = pixel_steps_m(self.crs, self.transform, self.width / 2, self.height / 2)
+        if max(ew, ns) / min(ew, ns) > MAX_PIXEL_ASPECT:
+            lon, lat = (float(v) for v in self.lonlat(self.width / 2, self.height / 2))
+            name = printable(self.path.name)
+            raise RasterError(
+                f"the {role} map {name} has pixels {ew:.2f} m wide and {ns:.2f} m tall on the ground ({self.crs}): "
+                f"windows cut from it would not be square; reproject it first, e.g. "
+                f"gdalwarp -t_srs EPSG:{utm_epsg(lon, lat)} -r bilinear {name} {Path(name).stem}-utm.tif")
 
     def check_readable(self) -> None:
         """Decode the map's first and last blocks: a truncated or damaged file fails here, at once,

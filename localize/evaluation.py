@@ -88,6 +88,7 @@ def query_windows(path: str | Path, window_px: int, count: int, seed: int = 0, *
     source = 2 * window_px if protocol.rotate != "none" else side  # room to turn ``side`` px to any heading
     rng = np.random.default_rng([seed, 1])
     with DistrictMap(path) as m:
+        m.check_square_pixels("query")  # its windows are cut square in pixels
         got = RandomSampler(window=source, count=count, seed=seed, max_masked=max_masked).sample(m.valid_mask())
         for r, c, img, _ in m.windows(got.positions, source):
             heading_deg = float(rng.uniform(0, 360)) if protocol.rotate != "none" else 0.0

@@ -4,7 +4,7 @@ Filters in a local metric plane (azimuthal equidistant about the first answer) f
 drone; they never see the true poses. Between frames each filter moves by the *frame-to-frame
 motion* (:mod:`localize.motion`: the ground's shift between consecutive frames, turned by the
 heading and scaled by the altitude, with its covariance), or, where none is measured, by its
-velocity.
+velocity, which the motions measure (:meth:`_Filter.move`).
 
 * **Lost** (take-off, or after a track was lost): the frame is searched over
   ``search_districts`` districts: the leading hypothesis's, and the others taken in turn in the
@@ -250,6 +250,7 @@ class _Filter:
     def __init__(self, xy: np.ndarray, v: np.ndarray, sigma_m: float, sigma_v: float) -> None:
         self.x = np.array([xy[0], xy[1], v[0], v[1]], np.float64)
         self.p = np.diag([sigma_m ** 2, sigma_m ** 2, sigma_v ** 2, sigma_v ** 2])
+        self.recent: deque[tuple[np.ndarray, float]] = deque(maxlen=4)  # the last motions' (m/s, dt)
 
     def predict(self, dt: float, accel: float) -> None:
         f = np.eye(4)
@@ -257,16 +258,36 @@ class _Filter:
         g = np.array([[dt * dt / 2, 0], [0, dt * dt / 2], [dt, 0], [0, dt]])
         self.x = f @ self.x
         self.p = f @ self.p @ f.T + accel ** 2 * g @ g.T
+        self.recent.clear()  # no motion measured: the next ones start afresh
 
-    def move(self, motion: Motion, dt: float) -> None:
+    def move(self, motion: Motion, dt: float, accel: float) -> None:
         """Move by a measured motion over ``dt`` seconds: the position by its vector, with its
-        covariance added; the velocity becomes the motion's."""
+        covariance added. The velocity takes the motion's mean velocity as a measurement with
+        the motion's covariance, and changes between motions by the drone's unmodelled
+        acceleration ``accel`` (m/s^2) or the acceleration the last motions show
+        (:meth:`manoeuvre_mps2`), whichever is more: one motion is the difference of two frames'
+        jitter (a gimbal's tilt of 0.5 degrees moves a frame's ground 2-3 m at 333 m), so alone
+        it is metres a second off, where consecutive ones cancel; in a turn the velocity follows."""
         self.x[:2] += motion.vector
         self.p[:2, :2] += motion.cov_m2
-        if dt > 0:
-            self.x[2:] = motion.vector / dt
-            self.p[2:, 2:] = motion.cov_m2 / dt ** 2
-            self.p[:2, 2:] = self.p[2:, :2] = 0.0
+        if dt <= 0:
+            return
+        self.recent.append((motion.vector / dt, dt))
+        q = max(accel, self.manoeuvre_mps2())
+        pv = self.p[2:, 2:] + (q * dt) ** 2 * np.eye(2)
+        k = pv @ np.linalg.inv(pv + motion.cov_m2 / dt ** 2)
+        self.x[2:] += k @ (motion.vector / dt - self.x[2:])
+        self.p[2:, 2:] = (np.eye(2) - k) @ pv
+        self.p[:2, 2:] = self.p[2:, :2] = 0.0
+
+    def manoeuvre_mps2(self) -> float:
+        """The acceleration the last four motions show (m/s^2; 0 with fewer): the change between
+        the mean velocity of the last two and of the two before, over the time between them
+        (a pair's mean cancels most of the frames' jitter)."""
+        if len(self.recent) < 4:
+            return 0.0
+        (u0, t0), (u1, t1), (u2, t2), (u3, t3) = self.recent
+        return float(np.hypot(*((u2 + u3) - (u0 + u1)) / 2) / ((t0 + t1 + t2 + t3) / 2))
 
     @property
     def sigma_m(self) -> float:
@@ -544,7 +565,7 @@ class Tracker:
             if f is None:
                 continue
             if motion is not None:
-                f.move(motion, dt)
+                f.move(motion, dt, opt.accel_mps2)
             else:
                 f.predict(dt, opt.accel_mps2)
         if self.track is not None:  # coasting since its last fix: the drift adds up (see drift_deg)

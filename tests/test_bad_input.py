@@ -252,6 +252,8 @@ CASES = {
     **{f"evaluate-retrieval-{k}": ([*EVR, "--store", "{store.h5}", "--query-map", "{%s}" % k], needle) for k, needle
        in [("empty.tif", "empty.tif"), ("corrupt.tif", "corrupt.tif"), ("truncated.tif", "truncated.tif"),
            ("nogeo.tif", "georeferencing"), ("tiny.tif", "too small")]},
+    "evaluate-retrieval-query-in-degrees": ([*EVR, "--store", "{store.h5}", "--query-map", "{degrees.tif}"],
+                                            "gdalwarp -t_srs EPSG:32636"),
     "evaluate-retrieval-store-corrupt": ([*EVR, "--store", "{corrupt.h5}", "--query-map", "{map}"], "corrupt.h5"),
     "evaluate-retrieval-out-dir-not-empty": ([*EVR[:-1], "{folder}", "--store", "{store.h5}", "--query-map",
                                               "{map}"], "not empty"),

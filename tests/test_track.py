@@ -241,6 +241,40 @@ def test_a_frame_sure_of_one_place_says_little_for_another():
     assert answer_weights([second, SimpleNamespace(confidence=0.58)], second, 0.05) == [0.0, 0.0]
 
 
+def test_the_velocity_averages_out_the_frames_jitter_and_follows_a_turn():
+    """Each motion is the difference of two frames' jitter (a gimbal's tilt moves each frame's
+    ground by metres): the filter's velocity, what the loop sends and extrapolates between
+    frames, is far closer to the next second's than the last motion alone on a straight leg, and
+    in a coordinated turn (30 degrees of bank at 13 m/s) it keeps up about as well."""
+    from localize.motion import Motion
+    from localize.track import _Filter
+
+    rng = np.random.default_rng(0)
+    t = np.arange(0, 40.001, 0.01)
+    omega = np.where((t > 25) & (t < 32), 9.81 * math.tan(math.radians(30)) / 13.0, 0.0)  # rad/s
+    course = np.cumsum(omega) * 0.01
+    path = np.cumsum(13.0 * np.stack([np.cos(course), np.sin(course)], 1), 0) * 0.01
+    p = path[::100]  # one frame a second
+    seen = p + rng.normal(0, 1.2, p.shape)  # metres per axis, each frame its own
+    f, cov = _Filter(np.zeros(2), np.zeros(2), 5.0, 30.0), np.eye(2) * 1.7 ** 2
+    ours, single = {"straight": [], "turn": []}, {"straight": [], "turn": []}
+    for k in range(1, len(p) - 1):
+        step = seen[k] - seen[k - 1]
+        f.move(Motion(float(step[0]), float(step[1]), cov, 0.5), 1.0, 0.5)
+        part = "turn" if 25 <= k <= 33 else "straight"
+        if k > 10:
+            ours[part].append(np.hypot(*(f.x[2:] - (p[k + 1] - p[k]))))
+            single[part].append(np.hypot(*(step - (p[k + 1] - p[k]))))
+    assert np.median(ours["straight"]) < 0.6 * np.median(single["straight"])
+    assert np.median(ours["turn"]) < 1.3 * np.median(single["turn"])
+    assert np.allclose(f.x[:2], seen[len(p) - 2] - seen[0])  # the position: every motion in full
+    straight = _Filter(np.zeros(2), np.zeros(2), 5.0, 30.0)
+    for k in range(1, 20):
+        step = seen[k] - seen[k - 1]
+        straight.move(Motion(float(step[0]), float(step[1]), cov, 0.5), 1.0, 0.5)
+    assert np.sqrt(np.trace(straight.p[2:, 2:]) / 2) < 1.7  # surer than one motion, as it is
+
+
 @pytest.mark.parametrize("step_m, learnt", [(10.0, True), (1.0, False)])
 def test_the_motion_is_calibrated_by_fixes_spread_enough(step_m, learnt):
     """The turn and scale that map the odometry onto the fixes are learnt from fixes spread along
