@@ -272,11 +272,12 @@ class _Filter:
         self.p[:2, :2] += motion.cov_m2
         if dt <= 0:
             return
-        self.recent.append((motion.vector / dt, dt))
+        u = motion.vector / dt  # the motion's mean velocity (m/s)
+        self.recent.append((u, dt))
         q = max(accel, self.manoeuvre_mps2())
         pv = self.p[2:, 2:] + (q * dt) ** 2 * np.eye(2)
         k = pv @ np.linalg.inv(pv + motion.cov_m2 / dt ** 2)
-        self.x[2:] += k @ (motion.vector / dt - self.x[2:])
+        self.x[2:] += k @ (u - self.x[2:])
         self.p[2:, 2:] = (np.eye(2) - k) @ pv
         self.p[:2, 2:] = self.p[2:, :2] = 0.0
 
