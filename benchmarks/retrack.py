@@ -10,7 +10,12 @@ share, seconds per frame by mode) and the same pooled over the flights per varia
 are deterministic; the seconds compare only within one run.
 
 Run: .venv/bin/python benchmarks/retrack.py CATALOG FLIGHT... [--variant search_fine_scale=none]
-     [--no-default] [--runtime openvino --precision bf16] [--frames-dir DIR]
+     [--no-default] [--runtime openvino --precision bf16] [--frames-dir DIR] [--drop 0.4 --drop-seeds 0,1]
+
+``--drop FRACTION`` tracks each flight with that share of its frames left out at random (never
+the first; one draw per ``--drop-seeds`` seed, the flight's row named ``FLIGHT-dropSEED``), as
+the loop skips frames it cannot keep up with: the gaps between frames it tracks grow, and with
+them how far the filters move on their velocity alone.
 
 ``--frames-dir`` also writes each flight's frames per variant, one CSV row a frame
 (``FLIGHT--VARIANT.csv``, as ``dus track`` writes its ``track.csv``), to compare them frame by frame.
@@ -22,6 +27,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -37,6 +43,16 @@ def variant_arg(text: str) -> dict:
     return out
 
 
+def dropped(flight, share: float, seed: int):
+    """The flight with ``share`` of its frames after the first left out at random (``seed``)."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    keep = [k for k in range(len(flight.readings)) if k == 0 or rng.random() >= share]
+    truth = None if flight.truth is None else [flight.truth[k] for k in keep]
+    return replace(flight, readings=[flight.readings[k] for k in keep], truth=truth)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("catalog", type=Path)
@@ -48,7 +64,11 @@ def main() -> None:
     ap.add_argument("--no-default", action="store_true",
                     help="Track only the variants, not the default options beside them.")
     ap.add_argument("--frames-dir", type=Path, help="Write each flight's frames per variant as CSV here.")
+    ap.add_argument("--drop", type=float, default=0.0, help="Share of frames left out at random (0-1).")
+    ap.add_argument("--drop-seeds", default="0", help="Seeds of the frames left out, e.g. 0,1 (with --drop).")
     args = ap.parse_args()
+    if not 0.0 <= args.drop < 1.0:
+        ap.error(f"--drop must lie in [0, 1), got {args.drop}")
 
     from catalog.build import INDEX_PARAMS
     from catalog.flights import FlightLocators, classifier_path, store_windows
@@ -68,8 +88,12 @@ def main() -> None:
     variants = {",".join(f"{k}={v}" for k, v in over.items()) or "default": over for over in
                 ([] if args.no_default else [{}]) + args.variant}
     tracked: dict[str, list] = {name: [] for name in variants}
-    for folder in args.flights:
-        flight = read_flight(folder)
+    runs = [(folder, None) for folder in args.flights] if not args.drop else [
+        (folder, int(seed)) for folder in args.flights for seed in args.drop_seeds.split(",")]
+    for folder, seed in runs:
+        flight, label = read_flight(folder), folder.name
+        if seed is not None:
+            flight, label = dropped(flight, args.drop, seed), f"{folder.name}-drop{seed}"
         for name, over in variants.items():
             with FlightLocators(store_windows(cat), backbone, clf, refine=True, fine=True) as locators:
                 t0 = time.perf_counter()
@@ -78,8 +102,8 @@ def main() -> None:
             tracked[name].append(frames)
             if args.frames_dir:  # as dus track writes its track.csv (localize.trackreport.read_track_csv reads it)
                 args.frames_dir.mkdir(parents=True, exist_ok=True)
-                (args.frames_dir / f"{folder.name}--{name}.csv").write_text(track_csv(frames))
-            print(json.dumps({"flight": folder.name, "variant": name, **track_row(summarize(frames), took)}),
+                (args.frames_dir / f"{label}--{name}.csv").write_text(track_csv(frames))
+            print(json.dumps({"flight": label, "variant": name, **track_row(summarize(frames), took)}),
                   flush=True)
     print(json.dumps({"runtime": args.runtime, "precision": args.precision,
                       "pooled": {name: pooled(frames) for name, frames in tracked.items()}}, indent=2))

@@ -4,7 +4,8 @@ Filters in a local metric plane (azimuthal equidistant about the first answer) f
 drone; they never see the true poses. Between frames each filter moves by the *frame-to-frame
 motion* (:mod:`localize.motion`: the ground's shift between consecutive frames, turned by the
 heading and scaled by the altitude, with its covariance), or, where none is measured, by its
-velocity, which the motions measure (:meth:`_Filter.move`).
+velocity, which the motions measure (:meth:`_Filter.move`) and which may turn as fast as the
+compass does (:meth:`_Filter.turn_mps2`).
 
 * **Lost** (take-off, or after a track was lost): the frame is searched over
   ``search_districts`` districts: the leading hypothesis's, and the others taken in turn in the
@@ -92,7 +93,9 @@ class TrackOptions:
         Standard error of a fully confident answer (m; see :meth:`Tracker.answer_sigma_m`).
     accel_mps2:
         The drone's unmodelled acceleration (m/s^2): how fast a prediction without measured
-        motion grows unsure.
+        motion grows unsure, and the velocity may change between motions; more in a turn
+        (the speed times the compass's turn rate, :meth:`_Filter.turn_mps2`) or a manoeuvre
+        the motions show (:meth:`_Filter.manoeuvre_mps2`).
     max_speed_mps:
         The drone's top speed (m/s): bounds a new hypothesis's velocity and where the drone can
         be found again after a track was lost.
@@ -281,6 +284,12 @@ class _Filter:
         self.p[2:, 2:] = (np.eye(2) - k) @ pv
         self.p[:2, 2:] = self.p[2:, :2] = 0.0
 
+    def turn_mps2(self, turn_rad: float, dt: float) -> float:
+        """The acceleration (m/s^2) of the velocity turned by ``turn_rad`` over ``dt`` seconds: the
+        speed times the turn rate (0 for ``dt`` <= 0). A drone that flies where it points turns its
+        velocity with its heading; the velocity the motions measure lags such a turn."""
+        return float(np.hypot(*self.x[2:])) * abs(turn_rad) / dt if dt > 0 else 0.0
+
     def manoeuvre_mps2(self) -> float:
         """The acceleration the last four motions show (m/s^2; 0 with fewer): the change between
         the mean velocity of the last two and of the two before, over the time between them
@@ -389,6 +398,8 @@ class Tracker:
         self.compass_bias = 0.0  # degrees: compass reading minus the estimated heading
         self.heading_fixes = 0  # fixes the compass bias was learnt from
         self.last_time: float | None = None
+        self.last_heading: float | None = None  # the compass's reading at the last frame (degrees)
+        self.turn = (0.0, 0.0)  # the compass's turn over the last interval (radians, seconds)
         self.misses = self.contradictions = 0
         self.probation = 0  # fixes a new track still needs before it reports positions
         self.track_fixes = 0  # fixes since the track was confirmed
@@ -500,6 +511,14 @@ class Tracker:
         return sorted((c for c in self.loc.one_per_place(found) if c.refined), key=lambda c: -c.support)
 
     # -- one frame -----------------------------------------------------------------------------
+    def _turn_rad(self, heading_deg: float | None) -> float:
+        """The compass's turn since the last frame (radians, signed; 0 when either reading is
+        unknown); the reading is kept for the next frame."""
+        last, self.last_heading = self.last_heading, heading_deg
+        if last is None or heading_deg is None:
+            return 0.0
+        return math.radians((heading_deg - last + 180.0) % 360.0 - 180.0)
+
     def _motion(self, image: np.ndarray, heading_deg: float | None, gsd_m: float) -> Motion | None:
         """The motion from the last frame, turned and scaled by the calibration (:meth:`_calibrate`),
         with the calibration's errors as its heading and scale errors (at least LEAST_TURN_DEG and
@@ -562,13 +581,16 @@ class Tracker:
             motion = self._motion(image, heading_deg, gsd_m)
             motion_ms = 1000 * (time.perf_counter() - t1)
         unsearchable = tilted or self._pick(gsd_m * image.shape[1])
+        self.turn = (self._turn_rad(heading_deg), dt)
         for f in [self.track] + [h.filter for h in self.hypotheses]:
             if f is None:
                 continue
+            # the heading's turn bounds how far the velocity may have turned (see turn_mps2)
+            accel = max(opt.accel_mps2, f.turn_mps2(*self.turn))
             if motion is not None:
-                f.move(motion, dt, opt.accel_mps2)
+                f.move(motion, dt, accel)
             else:
-                f.predict(dt, opt.accel_mps2)
+                f.predict(dt, accel)
         if self.track is not None:  # coasting since its last fix: the drift adds up (see drift_deg)
             k = math.tan(math.radians(opt.drift_deg))
             before = self.coast_m
@@ -618,7 +640,7 @@ class Tracker:
         # well under a degree, so its velocity is taken as east and north where the drone is
         return TrackState(time_s, True, lon, lat, float(self.track.x[2]), float(self.track.x[3]),
                           tuple(tuple(float(v) for v in row) for row in self.track.p), self.opt.shared_sigma_m,
-                          self.opt.accel_mps2, frame, confidence)
+                          max(self.opt.accel_mps2, self.track.turn_mps2(*self.turn)), frame, confidence)
 
     def _tracking_step(self, image: np.ndarray, gsd_m: float, heading_deg: float | None,
                        time_s: float) -> tuple[str, bool, Candidate | None]:

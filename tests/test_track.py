@@ -275,6 +275,44 @@ def test_the_velocity_averages_out_the_frames_jitter_and_follows_a_turn():
     assert np.sqrt(np.trace(straight.p[2:, 2:]) / 2) < 1.7  # surer than one motion, as it is
 
 
+def test_a_turn_of_the_compass_lets_the_velocity_turn_and_the_gate_hold_the_truth():
+    """A drone (34 m/s) that turns at 30 degrees of bank right after a gap in the motions: with
+    the compass's turn as the velocity's process noise (as the tracker moves its filters) the
+    velocity keeps up, and a frame without a motion two seconds on (a dropped frame) is
+    predicted half as far off, the true place inside the gate; with the unmodelled acceleration
+    alone the velocity lags and the true place falls outside the gate, where a right answer
+    would be taken for a contradiction."""
+    from localize.motion import Motion
+    from localize.track import GATE, Tracker, _Filter
+
+    v, dt = 34.0, 1.0
+    omega = 9.81 * math.tan(math.radians(30)) / v  # rad/s
+    course = np.concatenate([np.zeros(13), np.arange(1, 6) * omega * dt])  # east of north, rad
+    step = v * dt * np.stack([np.sin(course), np.cos(course)], 1)
+    truth = np.cumsum(step, 0)
+    tracker = Tracker(lambda footprint_m: None)
+    headings = [tracker._turn_rad(float(np.degrees(c))) for c in course]
+    assert headings[0] == 0.0 and np.allclose(headings[13:], omega * dt)
+    assert math.isclose(tracker._turn_rad(float(np.degrees(course[-1])) + 360.0), 0.0, abs_tol=1e-9)
+    cov = np.eye(2) * 1.5 ** 2
+    errors, gates = {}, {}
+    for name, turning in (("compass", True), ("accel only", False)):
+        f = _Filter(truth[0], step[0] / dt, 2.0, 1.0)
+        for k in range(1, len(course) - 2):
+            accel = max(0.5, f.turn_mps2(headings[k], dt)) if turning else 0.5
+            if k == 12:  # a gap in the motions just before the turn: its manoeuvre starts afresh
+                f.predict(dt, accel)
+            else:
+                f.move(Motion(float(step[k][0]), float(step[k][1]), cov, 0.5), dt, accel)
+        # the next frame dropped, the one after without a motion: two seconds on the velocity
+        k = len(course) - 1
+        turn = headings[k - 1] + headings[k]
+        f.predict(2 * dt, max(0.5, f.turn_mps2(turn, 2 * dt)) if turning else 0.5)
+        errors[name] = float(np.hypot(*(f.x[:2] - truth[k])))
+        gates[name] = f.gate(truth[k], 3.0)
+    assert errors["compass"] < 0.6 * errors["accel only"]
+    assert gates["compass"] <= GATE < gates["accel only"]
+
 @pytest.mark.parametrize("step_m, learnt", [(10.0, True), (1.0, False)])
 def test_the_motion_is_calibrated_by_fixes_spread_enough(step_m, learnt):
     """The turn and scale that map the odometry onto the fixes are learnt from fixes spread along
