@@ -13,9 +13,10 @@ Run: .venv/bin/python benchmarks/retrack.py CATALOG FLIGHT... [--variant search_
      [--no-default] [--runtime openvino --precision bf16] [--frames-dir DIR] [--drop 0.4 --drop-seeds 0,1]
 
 ``--drop FRACTION`` tracks each flight with that share of its frames left out at random (never
-the first; one draw per ``--drop-seeds`` seed, the flight's row named ``FLIGHT-dropSEED``), as
-the loop skips frames it cannot keep up with: the gaps between frames it tracks grow, and with
-them how far the filters move on their velocity alone.
+the first; one draw per ``--drop-seeds`` seed, the flight's row named ``FLIGHT-dropSEED``; the
+frames kept hold their times and are numbered afresh), as the loop skips frames it cannot keep
+up with: the gaps between frames it tracks grow, and with them how far the filters move on their
+velocity alone.
 
 ``--frames-dir`` also writes each flight's frames per variant, one CSV row a frame
 (``FLIGHT--VARIANT.csv``, as ``dus track`` writes its ``track.csv``), to compare them frame by frame.
