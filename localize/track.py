@@ -519,6 +519,11 @@ class Tracker:
             return 0.0
         return math.radians((heading_deg - last + 180.0) % 360.0 - 180.0)
 
+    def _accel_mps2(self, f: _Filter) -> float:
+        """The acceleration a filter's velocity may have had over the last interval (m/s^2): the
+        unmodelled ``accel_mps2``, or more where the compass turned (:meth:`_Filter.turn_mps2`)."""
+        return max(self.opt.accel_mps2, f.turn_mps2(*self.turn))
+
     def _motion(self, image: np.ndarray, heading_deg: float | None, gsd_m: float) -> Motion | None:
         """The motion from the last frame, turned and scaled by the calibration (:meth:`_calibrate`),
         with the calibration's errors as its heading and scale errors (at least LEAST_TURN_DEG and
@@ -585,8 +590,7 @@ class Tracker:
         for f in [self.track] + [h.filter for h in self.hypotheses]:
             if f is None:
                 continue
-            # the heading's turn bounds how far the velocity may have turned (see turn_mps2)
-            accel = max(opt.accel_mps2, f.turn_mps2(*self.turn))
+            accel = self._accel_mps2(f)
             if motion is not None:
                 f.move(motion, dt, accel)
             else:
@@ -640,7 +644,7 @@ class Tracker:
         # well under a degree, so its velocity is taken as east and north where the drone is
         return TrackState(time_s, True, lon, lat, float(self.track.x[2]), float(self.track.x[3]),
                           tuple(tuple(float(v) for v in row) for row in self.track.p), self.opt.shared_sigma_m,
-                          max(self.opt.accel_mps2, self.track.turn_mps2(*self.turn)), frame, confidence)
+                          self._accel_mps2(self.track), frame, confidence)
 
     def _tracking_step(self, image: np.ndarray, gsd_m: float, heading_deg: float | None,
                        time_s: float) -> tuple[str, bool, Candidate | None]:
