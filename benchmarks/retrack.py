@@ -32,7 +32,7 @@ from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from flight import pooled, track_row  # noqa: E402
+from flight import pooled, seeds_arg, track_row  # noqa: E402
 
 
 def variant_arg(text: str) -> dict:
@@ -66,7 +66,8 @@ def main() -> None:
                     help="Track only the variants, not the default options beside them.")
     ap.add_argument("--frames-dir", type=Path, help="Write each flight's frames per variant as CSV here.")
     ap.add_argument("--drop", type=float, default=0.0, help="Share of frames left out at random (0-1).")
-    ap.add_argument("--drop-seeds", default="0", help="Seeds of the frames left out, e.g. 0,1 (with --drop).")
+    ap.add_argument("--drop-seeds", type=seeds_arg, default=[0],
+                    help="Seeds of the frames left out, e.g. 0,1 or 0-2 (with --drop).")
     args = ap.parse_args()
     if not 0.0 <= args.drop < 1.0:
         ap.error(f"--drop must lie in [0, 1), got {args.drop}")
@@ -90,7 +91,7 @@ def main() -> None:
                 ([] if args.no_default else [{}]) + args.variant}
     tracked: dict[str, list] = {name: [] for name in variants}
     runs = [(folder, None) for folder in args.flights] if not args.drop else [
-        (folder, int(seed)) for folder in args.flights for seed in args.drop_seeds.split(",")]
+        (folder, seed) for folder in args.flights for seed in args.drop_seeds]
     for folder, seed in runs:
         flight, label = read_flight(folder), folder.name
         if seed is not None:
