@@ -18,7 +18,8 @@ compass does (:meth:`_Filter.turn_mps2`).
 * A hypothesis that answers from frames of their own agree with (``confirm_score``), through the
   measured motion between them (each scores its confidence; one not its frame's best, half of
   it times one less the best one's confidence, as the drone is in one place;
-  nothing when the frame's two most confident answers tie, as a street grid's copies do),
+  nothing when the frame's two most confident answers tie, as a street grid's copies do;
+  a frame that searched its district and was sure of other places fades it, ``miss_decay``),
   that no rival comes close to (``confirm_margin``; hypotheses whose positions gate each
   other are one place, merged, not rivals),
   once every district has been searched since the track was lost, becomes the **track**, on
@@ -135,7 +136,9 @@ class TrackOptions:
         times the doubt in that best answer, one less its confidence;
         nothing from a frame whose two most confident answers lie within ``tie_confidence``) and
         it leads every rival by ``confirm_margin``, and not before every district has been
-        searched since the track was lost.
+        searched since the track was lost. 1.9: two frames sure of one place (0.95 each) that
+        agree through the motion between them; the probation then checks it (2.5 held Joplin
+        seed 4 until frame 15, four frames after the right place first answered at 0.99).
     tie_confidence:
         A lost frame whose two most confident answers (distinct places) are closer than this in
         confidence scores no hypothesis.
@@ -147,6 +150,12 @@ class TrackOptions:
         A lost track bounds where the drone can be found again only if it had this many fixes.
     hypotheses, hypothesis_s:
         The most hypotheses kept, and how long one lasts without an answer agreeing (s).
+    miss_decay:
+        What a hypothesis's score is multiplied by for each lost frame that searched its
+        district, counted answers, and none of them agreed with it: its place was looked at
+        and not found (a missed detection), so a look-alike that answered early and then no
+        more stops blocking a place that answers now. Joplin seed 4: a look-alike's 1.70 from
+        frames 1-4 held off the right place's 2.97 at frame 14 (docs/results.md, Flights).
     context_fix, context_sure:
         A near answer less confident than ``context_sure`` is no fix when the frame's ground
         beyond the store's window agrees with the map about it less than ``context_fix`` (the
@@ -183,13 +192,14 @@ class TrackOptions:
     max_contradictions: int = 3
     candidates: int = 3
     search_districts: int = 2
-    confirm_score: float = 2.5
+    confirm_score: float = 1.9
     confirm_margin: float = 1.5
     tie_confidence: float = 0.05
     probation_fixes: int = 2
     established_fixes: int = 10
     hypotheses: int = 8
     hypothesis_s: float = 15.0
+    miss_decay: float = 0.8
     context_fix: float | None = 0.22
     context_sure: float = 0.7
     forget_s: float = 120.0
@@ -359,6 +369,15 @@ def answer_weights(answers: list[Candidate], best: Candidate | None, tie_confide
         return [0.0] * len(answers)
     doubt = 1.0 - float(best.confidence or 0.0) if best is not None else 1.0
     return [float(c.confidence) * (1.0 if c is best else 0.5 * doubt) for c in answers]
+
+
+def fade_missed(hypotheses: list[_Hypothesis], answered: set[int], districts: list[str], decay: float) -> None:
+    """Multiply by ``decay`` the score of every hypothesis not in ``answered`` (indices) whose
+    district (its last answer's) is among the ``districts`` a frame searched: the frame looked
+    there and was sure of other places."""
+    for k, h in enumerate(hypotheses):
+        if k not in answered and h.last.district in districts:
+            h.score *= decay
 
 
 def _merged(hypotheses: list[_Hypothesis]) -> list[_Hypothesis]:
@@ -731,6 +750,8 @@ class Tracker:
                 f = _Filter(z, np.zeros(2), sigma, opt.max_speed_mps / 2)
                 self.hypotheses.append(_Hypothesis(f, weight, time_s, c))
                 taken.add(len(self.hypotheses) - 1)
+        if counted:
+            fade_missed(self.hypotheses, taken, districts, opt.miss_decay)
         self.hypotheses = _merged(sorted(self.hypotheses, key=lambda h: (-h.score, -h.last_s)))[:opt.hypotheses]
         if not self.hypotheses:
             return "search", False, answer

@@ -241,6 +241,26 @@ def test_a_frame_sure_of_one_place_says_little_for_another():
     assert answer_weights([second, SimpleNamespace(confidence=0.58)], second, 0.05) == [0.0, 0.0]
 
 
+def test_a_place_searched_and_not_found_fades():
+    """A hypothesis whose district a lost frame searched, and whose place none of the frame's
+    counted answers agreed with, loses a share of its score (a missed detection); the one
+    answered, and one in a district the frame did not search, keep theirs."""
+    from types import SimpleNamespace
+
+    from localize.track import _Filter, _Hypothesis, fade_missed
+
+    def hyp(x, district, score):
+        return _Hypothesis(_Filter(np.array([x, 0.0]), np.zeros(2), 5.0, 30.0), score, 0.0,
+                           SimpleNamespace(district=district))
+
+    answered, missed, elsewhere = hyp(0, "a", 2.0), hyp(290, "a", 1.7), hyp(900, "b", 1.0)
+    hyps = [answered, missed, elsewhere]
+    for _ in range(3):
+        fade_missed(hyps, {0}, ["a"], 0.8)
+    assert answered.score == 2.0 and elsewhere.score == 1.0
+    assert missed.score == pytest.approx(1.7 * 0.8 ** 3)
+
+
 def test_the_velocity_averages_out_the_frames_jitter_and_follows_a_turn():
     """Each motion is the difference of two frames' jitter (a gimbal's tilt moves each frame's
     ground by metres): the filter's velocity, what the loop sends and extrapolates between
