@@ -212,6 +212,8 @@ class TrackOptions:
     def __post_init__(self) -> None:
         if self.search_fine_scale is not None:
             check_fine_scale(self.search_fine_scale)
+        if not 0.0 < self.miss_decay <= 1.0:  # above 1 a place searched and not found would gain
+            raise QueryError(f"miss_decay must lie in (0, 1] (1: no fading), got {self.miss_decay}")
 
 
 @dataclass

@@ -259,6 +259,13 @@ def test_a_place_searched_and_not_found_fades():
         fade_missed(hyps, {0}, ["a"], 0.8)
     assert answered.score == 2.0 and elsewhere.score == 1.0
     assert missed.score == pytest.approx(1.7 * 0.8 ** 3)
+    from localize.errors import QueryError
+    from localize.track import TrackOptions
+
+    for bad in (0.0, 1.2, -0.5):
+        with pytest.raises(QueryError, match=r"miss_decay must lie in \(0, 1\]"):
+            TrackOptions(miss_decay=bad)
+    assert TrackOptions(miss_decay=1.0).miss_decay == 1.0  # no fading is allowed
 
 
 def test_the_velocity_averages_out_the_frames_jitter_and_follows_a_turn():
