@@ -42,14 +42,29 @@ def track_geojson(frames: list[FrameTrack]) -> dict:
     return feature_collection(feats)
 
 
+#: Decimal places of a degree in ``TRACK.csv``: 1e-7 degree is at most 1.1 cm on the ground
+#: (MAVLink's degE7). Seven significant digits, as the other numbers are written, would keep
+#: five places of a longitude under 100 degrees (up to 1.1 m) and four beyond (up to 11 m).
+DEGREE_DECIMALS = 7
+
+
+def _cell(name: str, value) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return f"{value:.{DEGREE_DECIMALS}f}" if name.endswith(("lon", "lat")) else f"{value:.7g}"
+    return value
+
+
 def track_csv(frames: list[FrameTrack]) -> str:
+    """One CSV row a frame, every :class:`~localize.track.FrameTrack` field (degrees to
+    :data:`DEGREE_DECIMALS` places, other numbers to 7 significant digits)."""
     names = [x.name for x in fields(FrameTrack)]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(names)
     for f in frames:
-        w.writerow(["" if getattr(f, n) is None else (f"{getattr(f, n):.7g}" if isinstance(getattr(f, n), float)
-                                                         else getattr(f, n)) for n in names])
+        w.writerow([_cell(n, getattr(f, n)) for n in names])
     return buf.getvalue()
 
 

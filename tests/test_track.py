@@ -448,3 +448,24 @@ def test_districts_searched_for_one_frame_share_its_network_pass(demo_flight):
     assert found
     for b in found:  # each answer as its district's search alone gave it
         assert min(geod.inv(a.lon, a.lat, b.lon, b.lat)[2] for a in alone[b.district]) < 0.5, b
+
+
+def test_track_csv_keeps_positions_to_the_centimetre(tmp_path):
+    """A position written to track.csv and read back lies within 2 cm of where it was, west of
+    100 degrees too (seven significant digits kept four places there: up to 11 m)."""
+    from localize.track import FrameTrack
+    from localize.trackreport import read_track_csv, track_csv
+
+    geod = Geod(ellps="WGS84")
+    here = [(-101.234567891, 47.123456789), (31.291081250, 30.048132370), (-94.51234567, 37.0845678)]
+    frames = [FrameTrack(frame=k, image=f"frames/{k:06d}.png", time_s=float(k), state="tracking", mode="near",
+                         fix=True, lon=lon, lat=lat, sigma_m=2.123456789, district="d", confidence=0.9,
+                         heading_deg=12.3, seconds=0.1, true_lon=lon + 1e-5, true_lat=lat)
+              for k, (lon, lat) in enumerate(here)]
+    path = tmp_path / "track.csv"
+    path.write_text(track_csv(frames))
+    back = read_track_csv(path)
+    for f, g in zip(frames, back):
+        assert geod.inv(f.lon, f.lat, g.lon, g.lat)[2] < 0.02
+        assert geod.inv(f.true_lon, f.true_lat, g.true_lon, g.true_lat)[2] < 0.02
+        assert g.sigma_m == pytest.approx(f.sigma_m, rel=1e-6)
