@@ -38,6 +38,18 @@ GPS_LEAP_S = 18
 NO_FIX, FIX_2D, FIX_3D = 0, 2, 3
 
 
+def constant_velocity(dt_s: float, accel_mps2: float) -> tuple[np.ndarray, np.ndarray]:
+    """The constant-velocity model over ``dt_s`` seconds of a state (x, y, vx, vy; metres and
+    m/s): its transition (4 x 4) and the process noise (4 x 4) of an unmodelled acceleration
+    of ``accel_mps2`` (m/s^2, one standard deviation), white over the interval. The tracker's
+    filter (:class:`localize.track.Tracker`) predicts with it between frames, and
+    :meth:`TrackState.fix_at` between messages."""
+    f = np.eye(4)
+    f[0, 2] = f[1, 3] = dt_s
+    g = np.array([[dt_s * dt_s / 2, 0], [0, dt_s * dt_s / 2], [dt_s, 0], [0, dt_s]])
+    return f, accel_mps2 ** 2 * g @ g.T
+
+
 @dataclass(frozen=True)
 class TrackState:
     """The tracker's filter after a frame: ``time_s`` (the frame's, s of flight), where it was
@@ -66,10 +78,8 @@ class TrackState:
         if not self.tracking or self.lon is None:
             return GnssFix(unix_s=unix_s, flight_s=time_s, fix_type=NO_FIX, frame=self.frame)
         dt_s = max(0.0, time_s - self.time_s)
-        f = np.eye(4)
-        f[0, 2] = f[1, 3] = dt_s
-        g = np.array([[dt_s * dt_s / 2, 0], [0, dt_s * dt_s / 2], [dt_s, 0], [0, dt_s]])
-        p = f @ np.asarray(self.cov, np.float64) @ f.T + self.accel_mps2 ** 2 * g @ g.T
+        f, q = constant_velocity(dt_s, self.accel_mps2)
+        p = f @ np.asarray(self.cov, np.float64) @ f.T + q
         east, north = self.v_east * dt_s, self.v_north * dt_s
         lon, lat = self.lon, self.lat
         if east or north:

@@ -60,7 +60,7 @@ from pyproj import Transformer
 from geotiles.geodesy import geodesic_m
 
 from .errors import OffNadir, QueryError
-from .gnss import RADIUS95, TrackState
+from .gnss import RADIUS95, TrackState, constant_velocity
 from .locate import Locator
 from .motion import Motion, MotionEstimator
 from .perspective import MAX_OFF_NADIR_DEG, nadir_view
@@ -268,11 +268,10 @@ class _Filter:
         self.recent: deque[tuple[np.ndarray, float]] = deque(maxlen=4)  # the last motions' (m/s, dt)
 
     def predict(self, dt: float, accel: float) -> None:
-        f = np.eye(4)
-        f[0, 2] = f[1, 3] = dt
-        g = np.array([[dt * dt / 2, 0], [0, dt * dt / 2], [dt, 0], [0, dt]])
+        """Move on the velocity alone for ``dt`` seconds (:func:`localize.gnss.constant_velocity`)."""
+        f, q = constant_velocity(dt, accel)
         self.x = f @ self.x
-        self.p = f @ self.p @ f.T + accel ** 2 * g @ g.T
+        self.p = f @ self.p @ f.T + q
         self.recent.clear()  # no motion measured: the next ones start afresh
 
     def move(self, motion: Motion, dt: float, accel: float) -> None:
