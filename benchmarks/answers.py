@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -47,25 +46,31 @@ def main() -> None:
     from catalog.store import DistrictCatalog
     from geotiles.geodesy import GEOD
     from localize.backbones import load_backbone
-    from localize.errors import QueryError
+    from localize.errors import FlightError, QueryError
     from localize.flight import read_flight
     from localize.perspective import nadir_view
     from localize.queries import gsd_from_camera, read_image
 
+    flights = []  # every folder read and checked before the network loads
+    for folder in args.flights:
+        try:
+            flight = read_flight(folder)
+        except FlightError as exc:
+            ap.error(str(exc))
+        if flight.truth is None:
+            ap.error(f"{folder} holds no poses.geojson: no true pose to search at")
+        flights.append(flight)
     cat = DistrictCatalog.open(args.catalog)
     backbone = load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"], runtime=args.runtime,
                              precision=args.precision)
-    for folder in args.flights:
-        flight = read_flight(folder)
-        if flight.truth is None:
-            sys.exit(f"{folder} holds no poses.geojson: no true pose to search at")
+    truth = args.at == "truth"
+    for folder, flight in zip(args.flights, flights):
         searched, offsets, errors = 0, [], []
         with FlightLocators(store_windows(cat), backbone, None, refine=True, fine=True) as locators:
             for k in range(args.first, len(flight.readings), args.every):
                 pose, reading = flight.truth[k], flight.readings[k]
                 if pose.district is None or pose.outside:
                     continue
-                truth = args.at == "truth"
                 altitude = pose.altitude_m if truth else reading.altitude_m
                 heading = pose.heading_deg if truth else reading.heading_deg
                 tilt = (pose.pitch_deg, pose.roll_deg) if truth else (reading.pitch_deg, reading.roll_deg)

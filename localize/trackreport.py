@@ -48,7 +48,8 @@ def track_geojson(frames: list[FrameTrack]) -> dict:
 DEGREE_DECIMALS = 7
 
 
-def _cell(name: str, value) -> str:
+def _cell(name: str, value: object) -> object:
+    """A field's CSV cell (the writer turns what is not a string into one)."""
     if value is None:
         return ""
     if isinstance(value, float):
