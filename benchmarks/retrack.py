@@ -77,11 +77,24 @@ def main() -> None:
     from catalog.store import DistrictCatalog
     from localize.backbones import load_backbone
     from localize.classifier import DistrictClassifier
+    from localize.errors import FlightError, QueryError
     from localize.flight import read_flight
     from localize.loop import track_flight
     from localize.track import TrackOptions, summarize
     from localize.trackreport import track_csv
 
+    # the flights and the variants checked before the network loads (a bad one: one line, exit 2)
+    flights = {}
+    for folder in args.flights:
+        try:
+            flights[folder] = read_flight(folder)
+        except FlightError as exc:
+            ap.error(str(exc))
+    for over in args.variant:
+        try:
+            TrackOptions(**over)
+        except (TypeError, QueryError) as exc:
+            ap.error(f"--variant {over}: {exc}")
     cat = DistrictCatalog.open(args.catalog)
     backbone = load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"], runtime=args.runtime,
                              precision=args.precision)
@@ -93,7 +106,7 @@ def main() -> None:
     runs = [(folder, None) for folder in args.flights] if not args.drop else [
         (folder, seed) for folder in args.flights for seed in args.drop_seeds]
     for folder, seed in runs:
-        flight, label = read_flight(folder), folder.name
+        flight, label = flights[folder], folder.name
         if seed is not None:
             flight, label = dropped(flight, args.drop, seed), f"{folder.name}-drop{seed}"
         for name, over in variants.items():
