@@ -12,6 +12,9 @@ Two ways to run:
   come (a file's at their presentation times) and keeps only the newest: a frame never waits
   behind older ones, and the ones skipped are counted (``dropped``). A sender sends on its own
   clock; each fix's *latency* is from the frame's capture to the first message sent from it.
+  The first frame is tracked once by a throwaway tracker before the clock starts
+  (:meth:`~localize.track.Tracker.warm_up`): a process's first search costs about twice a later
+  one, and would drop the frames behind it.
 * **Replay** (a file, by default): every frame is tracked in turn and the messages are those a
   live run would have sent at each moment of the flight's own clock, as fast as the frames can
   be tracked; a fix's latency is the time its frame took to track.
@@ -117,6 +120,18 @@ class DroneLoop:
         self.missing: dict[str, int] = {}  # frames skipped for a reading nobody gave, by reading
 
     # -- one frame ------------------------------------------------------------------------------
+    def _warm_up(self, fr: FootageFrame) -> None:
+        """Track the first frame once with a throwaway tracker (:meth:`Tracker.warm_up`) before the
+        clock starts; skipped when its readings are not all known yet."""
+        ap = self.autopilot.readings() if self.autopilot is not None else AutopilotReadings()
+        heading = ap.heading_deg if ap.heading_deg is not None else fr.heading_deg
+        alt = ap.altitude_m if ap.altitude_m is not None else fr.altitude_m
+        fov = fr.fov_deg if self.opt.calibration is None else self.opt.calibration.fov_deg()
+        if alt is None or fov is None:
+            return
+        image = fr.image if self.opt.calibration is None else undistort(fr.image, self.opt.calibration)
+        self.tracker.warm_up(image, heading, alt, fov, pitch_deg=fr.pitch_deg, roll_deg=fr.roll_deg)
+
     def _track(self, fr: FootageFrame, live: bool) -> tuple[FrameTrack | None, TrackState | None, float | None]:
         ap = self.autopilot.readings() if self.autopilot is not None else AutopilotReadings()
         heading = ap.heading_deg if ap.heading_deg is not None else fr.heading_deg
@@ -201,13 +216,18 @@ class DroneLoop:
         box: dict = {"frame": None, "done": False, "error": None, "state": None, "captured": None, "amsl": None,
                      "unsent": False}
         stop = threading.Event()
+        clock = threading.Event()  # set when the reader's clock starts (after the warm-up)
 
         def read() -> None:
-            t0, first = time.monotonic(), None
+            t0, first = None, None
             try:
                 for fr in footage:
                     if stop.is_set():
                         return
+                    if t0 is None:  # the searches warmed up on the first frame before the clock starts
+                        self._warm_up(fr)
+                        t0 = time.monotonic()
+                        clock.set()
                     if not footage.live:  # a file: each frame when the camera would have taken it
                         first = fr.time_s if first is None else first
                         wait = t0 + (fr.time_s - first) - time.monotonic()
@@ -223,11 +243,16 @@ class DroneLoop:
             except Exception as exc:  # noqa: BLE001 - handed to the main thread, raised there
                 box["error"] = exc
             finally:
+                clock.set()
                 with cond:
                     box["done"] = True
                     cond.notify_all()
 
         def send() -> None:
+            # the messages start with the footage's clock, so their times are the flight's
+            while not clock.wait(0.05):
+                if stop.is_set():
+                    return
             period, start, n = 1.0 / self.opt.rate_hz, time.monotonic(), 0
             try:
                 while not stop.is_set():

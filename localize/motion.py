@@ -8,6 +8,13 @@ in the heading turn the motion and errors in the altitude scale it: :class:`Moti
 both as its covariance. Featureless ground, a frame that shares too little with the previous
 one, or a correlation peak that is no peak gives no motion (the filter then coasts on its
 velocity).
+
+The two views are also aligned by their rotation (:func:`cv2.findTransformECC`, a Euclidean
+warp from the phase correlation's shift, at half resolution): the degrees by which this frame's heading was off
+more than the previous frame's (``Motion.rotation_deg``). A compass's noise and the wander
+of its bias show there as they happen, to a few hundredths of a degree on the shared pairs,
+so the headings, less these rotations summed, keep the first one's error: a gyro from the
+imagery, by which :class:`SteadyCompass` steadies the compass.
 """
 
 from __future__ import annotations
@@ -29,17 +36,28 @@ MIN_RESPONSE = 0.3
 MIN_CONTRAST = 2.0
 #: The largest shift measured, as a share of the view (farther, the views share too little).
 MAX_SHIFT = 0.35
+#: The largest rotation measured between two views (degrees): more than a compass's noise and
+#: the change of its bias between two frames; an alignment that turns further is taken as failed.
+MAX_ROTATION_DEG = 10.0
+#: The aligned views' correlation (ECC's coefficient) under which their rotation is not taken
+#: (consecutive frames of the shared pairs' flights align at 0.91-0.998).
+MIN_ALIGNMENT = 0.8
+_ECC_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 1e-4)
 
 
 @dataclass(frozen=True)
 class Motion:
     """The drone's motion between two frames: metres east and north (the ground's shift), its
-    2x2 covariance (m^2) and the correlation's peak response (0-1)."""
+    2x2 covariance (m^2), the correlation's peak response (0-1), and ``rotation_deg``: the
+    degrees by which the heading this frame was given was off more than the previous frame's
+    (clockwise positive, as headings are; None where the views could not be aligned). The
+    shift is measured with the rotation taken off."""
 
     east_m: float
     north_m: float
     cov_m2: np.ndarray
     response: float
+    rotation_deg: float | None = None
 
     @property
     def vector(self) -> np.ndarray:
@@ -62,10 +80,14 @@ class MotionEstimator:
     shift_sigma_px:
         Standard error of the measured shift in frame pixels (a gimbal's jitter and the
         correlation's own error).
+    align:
+        Also measure the rotation between the views (``Motion.rotation_deg``) and the shift
+        with it taken off.
     """
 
-    def __init__(self, shift_sigma_px: float = 1.5) -> None:
+    def __init__(self, shift_sigma_px: float = 1.5, align: bool = True) -> None:
         self.shift_sigma_px = shift_sigma_px
+        self.align = align
         self._window = cv2.createHanningWindow((VIEW_PX, VIEW_PX), cv2.CV_32F)
         self._last: _View | None = None
 
@@ -89,15 +111,27 @@ class MotionEstimator:
             return None
         grey = last.grey
         k, turn = last.gsd_m / view.gsd_m, view.turn_deg - last.turn_deg
-        if abs(k - 1) > 0.02 or abs(turn) > 0.05:  # the altitude or the correction changed
+        if abs(k - 1) > 0.02 or abs(turn) > 1e-3:  # the altitude or the correction changed
             # the last view was turned north-up by (compass - its correction): turning it by the
             # correction's change gives it this frame's (OpenCV's positive angle is counter-clockwise)
             m = cv2.getRotationMatrix2D(((VIEW_PX - 1) / 2, (VIEW_PX - 1) / 2), turn, k if abs(k - 1) > 0.02 else 1.0)
             grey = cv2.warpAffine(grey, m, (VIEW_PX, VIEW_PX), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
         (dx, dy), response = cv2.phaseCorrelate(grey, view.grey, self._window)
-        if not (math.isfinite(dx) and math.isfinite(dy)) or response < MIN_RESPONSE:
+        if not (math.isfinite(dx) and math.isfinite(dy)) or math.hypot(dx, dy) > MAX_SHIFT * VIEW_PX:
             return None
-        if math.hypot(dx, dy) > MAX_SHIFT * VIEW_PX:
+        # aligned from the correlation's shift even where its peak is low: views turned a few
+        # degrees apart correlate poorly, and the alignment is what turns them back
+        rotation = _rotation(grey, view.grey, dx, dy) if self.align else None
+        if rotation is not None:
+            # this frame's view again at the heading less the rotation (a correction of the
+            # compass larger by it): the two views then differ by the shift alone, and the next
+            # frame is measured against this one as corrected
+            view = _north_up(image, heading_deg - rotation, gsd_m, turn_deg + rotation)
+            self._last = view
+            (dx, dy), response = cv2.phaseCorrelate(grey, view.grey, self._window)
+            if not (math.isfinite(dx) and math.isfinite(dy)) or math.hypot(dx, dy) > MAX_SHIFT * VIEW_PX:
+                return None
+        if response < MIN_RESPONSE:
             return None
         # the ground moved by (dx, dy) view px (x east, y south): the drone moved the other way
         d = np.array([-dx, dy], np.float64) * view.gsd_m
@@ -111,7 +145,27 @@ class MotionEstimator:
             cov = rot @ np.diag([along ** 2, across ** 2]) @ rot.T
         else:
             cov = np.eye(2) * sigma_shift ** 2
-        return Motion(float(d[0]), float(d[1]), cov, float(response))
+        return Motion(float(d[0]), float(d[1]), cov, float(response), rotation)
+
+
+def _rotation(last: np.ndarray, grey: np.ndarray, dx: float, dy: float) -> float | None:
+    """The rotation (degrees, clockwise positive) of view ``grey``'s ground against ``last``'s,
+    aligned by ECC from the shift (``dx``, ``dy``) view px; None when the alignment fails, turns
+    more than MAX_ROTATION_DEG or correlates less than MIN_ALIGNMENT."""
+    # at half the views' resolution (a Gaussian pyramid's level: smoothed as ECC wants its input),
+    # a third of the cost and the same angle within a hundredth of a degree on the shared flights
+    warp = np.array([[1.0, 0.0, dx / 2], [0.0, 1.0, dy / 2]], np.float32)
+    try:
+        cc, warp = cv2.findTransformECC(cv2.pyrDown(last), cv2.pyrDown(grey), warp, cv2.MOTION_EUCLIDEAN,
+                                        _ECC_CRITERIA, None, 1)
+    except cv2.error:  # no convergence (featureless or unrelated views)
+        return None
+    # the warp takes the last view's pixels to this one's; its angle in image axes (y down) is
+    # the change of the heading's error (checked against the shared flights' true headings)
+    angle = math.degrees(math.atan2(float(warp[1, 0]), float(warp[0, 0])))
+    if not math.isfinite(angle) or abs(angle) > MAX_ROTATION_DEG or cc < MIN_ALIGNMENT:
+        return None
+    return angle
 
 
 def _north_up(image: np.ndarray, heading_deg: float, gsd_m: float, turn_deg: float = 0.0) -> _View:
@@ -131,3 +185,40 @@ def _north_up(image: np.ndarray, heading_deg: float, gsd_m: float, turn_deg: flo
     m[:, 2] += (VIEW_PX - full) / 2
     turned = cv2.warpAffine(small, m, (VIEW_PX, VIEW_PX), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     return _View(turned, gsd_m * side / full, gsd_m, turn_deg)
+
+
+class SteadyCompass:
+    """A compass's readings steadied by the imagery's rotation between frames (degrees).
+
+    Each reading is taken with an offset (:meth:`read`) that the rotations measured between
+    consecutive views (:attr:`Motion.rotation_deg`, the change of the reading's error) take off
+    as they come (:meth:`rotated`), so the noise of each reading and the wander of the
+    compass's bias leave the steadied reading, whose error is a mean of the errors of the
+    readings before it. The offset fades towards the raw reading by one over the readings so
+    far (a mean over all of them), or over ``memory_s`` seconds once that is more (a mean over
+    about that long: a frame without a measured rotation passes on its reading's noise, which
+    the fading bounds).
+
+    Frames must be turned north-up at the steadied reading with the offset as part of the
+    correction taken off the compass (``MotionEstimator.step(..., turn_deg=... - offset_deg)``),
+    so the last frame's view is turned by the fading first and the rotation measured is the
+    compass's own.
+    """
+
+    def __init__(self, memory_s: float = 600.0) -> None:
+        if not memory_s > 0:
+            raise ValueError(f"memory_s must be positive (s), got {memory_s}")
+        self.memory_s = memory_s
+        self.offset_deg = 0.0
+        self.readings = 0
+
+    def read(self, heading_deg: float, dt_s: float) -> float:
+        """The steadied reading of the compass's ``heading_deg``, ``dt_s`` seconds after the last."""
+        self.readings += 1
+        fade = max(1.0 / self.readings, 1.0 - math.exp(-max(dt_s, 0.0) / self.memory_s))
+        self.offset_deg *= 1.0 - fade
+        return (heading_deg + self.offset_deg) % 360.0
+
+    def rotated(self, rotation_deg: float) -> None:
+        """Take off the rotation measured between the last frame's view and this one's."""
+        self.offset_deg = (self.offset_deg - rotation_deg + 180.0) % 360.0 - 180.0

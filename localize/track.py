@@ -5,7 +5,9 @@ drone; they never see the true poses. Between frames each filter moves by the *f
 motion* (:mod:`localize.motion`: the ground's shift between consecutive frames, turned by the
 heading and scaled by the altitude, with its covariance), or, where none is measured, by its
 velocity, which the motions measure (:meth:`_Filter.move`) and which may turn as fast as the
-compass does (:meth:`_Filter.turn_mps2`).
+compass does (:meth:`_Filter.turn_mps2`). The compass is read steadied by the rotations the
+motion measures between frames (``steady_compass``): its noise and the wander of its bias
+leave the heading, whose error, the mean of the readings' before it, the fixes learn.
 
 * **Lost** (take-off, or after a track was lost): the frame is searched over
   ``search_districts`` districts: the leading hypothesis's, and the others taken in turn in the
@@ -62,7 +64,7 @@ from geotiles.geodesy import geodesic_m
 from .errors import OffNadir, QueryError
 from .gnss import RADIUS95, TrackState, constant_velocity
 from .locate import Locator
-from .motion import Motion, MotionEstimator
+from .motion import Motion, MotionEstimator, SteadyCompass
 from .perspective import MAX_OFF_NADIR_DEG, nadir_view
 from .queries import gsd_from_camera
 from .refine import check_fine_scale
@@ -168,6 +170,16 @@ class TrackOptions:
     motion, shift_sigma_px:
         Measure the frame-to-frame motion (:mod:`localize.motion`), and its standard error in
         frame pixels (a gimbal's jitter).
+    steady_compass, compass_memory_s:
+        Steady the compass by the rotation the motion measures between frames
+        (``Motion.rotation_deg``, the change of the reading's error): each reading is taken with
+        the offset those rotations summed (:class:`localize.motion.SteadyCompass`): the reading's
+        noise and the wander of its bias leave the heading (on NAIP seed 4 the bias wanders by
+        5 degrees in 55 s, faster than fixes can follow), whose error is the mean error of the
+        readings before it, a bias that moves ever more slowly and that the fixes learn
+        (:attr:`Tracker.compass_bias`). The mean is over the last ``compass_memory_s`` seconds
+        at most: the imagery's rotations err by hundredths of a degree, but a frame whose motion
+        is not measured passes on its reading's noise.
     votes:
         Frames whose district probabilities are summed.
     single_frame, single_every:
@@ -205,6 +217,8 @@ class TrackOptions:
     forget_s: float = 120.0
     motion: bool = True
     shift_sigma_px: float = 1.5
+    steady_compass: bool = True
+    compass_memory_s: float = 600.0
     votes: int = 5
     single_frame: bool = False
     single_every: int = 1
@@ -212,6 +226,8 @@ class TrackOptions:
     def __post_init__(self) -> None:
         if self.search_fine_scale is not None:
             check_fine_scale(self.search_fine_scale)
+        if not self.compass_memory_s > 0:
+            raise QueryError(f"compass_memory_s must be positive (s), got {self.compass_memory_s}")
         if not 0.0 < self.miss_decay <= 1.0:  # above 1 a place searched and not found would gain
             raise QueryError(f"miss_decay must lie in (0, 1] (1: no fading), got {self.miss_decay}")
 
@@ -415,7 +431,8 @@ class Tracker:
         self._inv: Transformer | None = None
         self.track: _Filter | None = None
         self.hypotheses: list[_Hypothesis] = []
-        self.compass_bias = 0.0  # degrees: compass reading minus the estimated heading
+        self.compass_bias = 0.0  # degrees: steadied compass reading minus the estimated heading
+        self.compass = SteadyCompass(self.opt.compass_memory_s)  # see steady_compass
         self.heading_fixes = 0  # fixes the compass bias was learnt from
         self.last_time: float | None = None
         self.last_heading: float | None = None  # the compass's reading at the last frame (degrees)
@@ -428,7 +445,7 @@ class Tracker:
         self.votes: deque[np.ndarray] = deque(maxlen=self.opt.votes)
         self.searched: set[str] = set()  # districts searched whole since the track was lost
         self.cycle: set[str] = set()  # those searched in the current turn (see search_districts)
-        self.motion = MotionEstimator(self.opt.shift_sigma_px)
+        self.motion = MotionEstimator(self.opt.shift_sigma_px, align=self.opt.steady_compass)
         self.correction = complex(1.0, 0.0)  # turns and scales the measured motion (see _calibrate)
         # the correction's standard errors: turn (radians), scale (fraction)
         self.correction_sigma = (math.radians(self.opt.heading_tolerance_deg), SCALE_SIGMA)
@@ -551,8 +568,11 @@ class Tracker:
         c = self.correction
         turn, scale = self.correction_sigma
         sigmas = (max(LEAST_TURN_DEG, math.degrees(turn)), max(LEAST_SCALE, scale))
-        heading = None if heading_deg is None else (heading_deg - math.degrees(np.angle(c))) % 360.0
-        m = self.motion.step(image, heading, gsd_m * abs(c), *sigmas, turn_deg=math.degrees(np.angle(c)))
+        turn = math.degrees(np.angle(c))
+        heading = None if heading_deg is None else (heading_deg - turn) % 360.0
+        # the correction taken off the compass's own reading: the calibration's turn, less the
+        # steadying's offset (each frame's view is then compared at the same correction)
+        m = self.motion.step(image, heading, gsd_m * abs(c), *sigmas, turn_deg=turn - self.compass.offset_deg)
         if m is None:
             self.odometry_pairs.clear()  # the odometry has a gap: start the pairs again
         else:
@@ -593,6 +613,8 @@ class Tracker:
         gsd_m = gsd_from_camera(altitude_m, fov_deg, image.shape[1])
         dt = 0.0 if self.last_time is None else time_s - self.last_time
         self.last_time = time_s
+        if heading_deg is not None and opt.steady_compass:
+            heading_deg = self.compass.read(heading_deg, dt)
         tilted = False
         try:
             image = nadir_view(image, fov_deg, pitch_deg, roll_deg)
@@ -605,6 +627,10 @@ class Tracker:
             t1 = time.perf_counter()
             motion = self._motion(image, heading_deg, gsd_m)
             motion_ms = 1000 * (time.perf_counter() - t1)
+            if motion is not None and motion.rotation_deg is not None and opt.steady_compass:
+                # the reading was off by this much more than the last frame's: take it off
+                self.compass.rotated(motion.rotation_deg)
+                heading_deg = (heading_deg - motion.rotation_deg) % 360.0
         unsearchable = tilted or self._pick(gsd_m * image.shape[1])
         self.turn = (self._turn_rad(heading_deg), dt)
         for f in [self.track] + [h.filter for h in self.hypotheses]:
@@ -653,6 +679,15 @@ class Tracker:
                             else None if self.loc is None else self._voted())
         out.seconds = time.perf_counter() - t0
         return out
+
+    def warm_up(self, image: np.ndarray, heading_deg: float | None, altitude_m: float, fov_deg: float,
+                pitch_deg: float = 0.0, roll_deg: float = 0.0) -> None:
+        """Track one frame with a throwaway tracker that shares this one's locators, leaving this
+        one as it was: a process's first search opens the stores and maps and makes the network's
+        first passes (NAIP in the loop: 1.7-2.0 s, where the next lost frames take 0.9-1.1 s),
+        which in real time would drop the frames that come meanwhile."""
+        Tracker(self.choose or self.loc, self.opt).step(image, 0.0, heading_deg, altitude_m, fov_deg,
+                                                         pitch_deg=pitch_deg, roll_deg=roll_deg)
 
     def state(self, time_s: float, frame: int = -1, confidence: float | None = None) -> TrackState:
         """The filter after the frame at ``time_s`` as :class:`~localize.gnss.TrackState`: a fix

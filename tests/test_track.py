@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from pyproj import Geod
 
-from localize.motion import MotionEstimator
+from localize.motion import MotionEstimator, SteadyCompass
 
 
 def _texture(seed: int, size: int = 900) -> np.ndarray:
@@ -61,6 +61,53 @@ def test_motion_holds_when_the_heading_correction_changes():
     est.step(frames[0], 40.0 + bias, 1.0, 2.0, 0.02)  # no correction given: the two views turned 6 degrees apart
     m = est.step(frames[1], 40.0, 1.0, 2.0, 0.02)
     assert m is None or math.hypot(m.east_m - 12, m.north_m - 7) > 0.5
+
+
+@pytest.mark.parametrize("errors_deg", [(1.3, -0.8), (-2.0, 1.5)])
+def test_motion_measures_the_change_of_the_compass_error(errors_deg):
+    """The drone turns from 40 to 43 degrees between two frames 12 m east and 7 m north apart, and
+    its compass reads each heading off by ``errors_deg``: the views' rotation is the second error
+    less the first within 0.1 degrees, and the motion, measured with it taken off, is still the
+    truth within 0.5 m; without the alignment there is no rotation."""
+    ground = _texture(1)
+    frames = [_frame(ground, 0, 0, 40.0), _frame(ground, 12, 7, 43.0)]
+    est = MotionEstimator()
+    est.step(frames[0], 40.0 + errors_deg[0], 1.0, 2.0, 0.02)
+    m = est.step(frames[1], 43.0 + errors_deg[1], 1.0, 2.0, 0.02)
+    assert m is not None and m.rotation_deg is not None, m
+    assert abs(m.rotation_deg - (errors_deg[1] - errors_deg[0])) < 0.1, m.rotation_deg
+    assert abs(m.east_m - 12) < 0.5 and abs(m.north_m - 7) < 0.5, m
+    plain = MotionEstimator(align=False)
+    plain.step(frames[0], 40.0 + errors_deg[0], 1.0, 2.0, 0.02)
+    m = plain.step(frames[1], 43.0 + errors_deg[1], 1.0, 2.0, 0.02)
+    assert m is None or m.rotation_deg is None
+
+
+def test_the_compass_steadied_by_the_imagery_keeps_the_readings_mean_error():
+    """A drone flies 25 frames straight and then turns at 4 degrees a second, its compass's bias
+    wandering from 0 to 8 degrees with 1 degree of noise: steadied by the views' rotations, the
+    reading's error is the mean error of the readings so far within 0.3 degrees, and moves by
+    less than 0.5 degrees a frame where the raw one jumps by more than 2; the motion holds."""
+    ground, rng = _texture(2, 1400), np.random.default_rng(0)
+    est, compass = MotionEstimator(), SteadyCompass()
+    raw, steady = [], []
+    for k in range(40):
+        true = 40.0 + max(0, k - 25) * 4.0
+        reading = true + 8.0 * k / 39 + rng.normal(0.0, 1.0)
+        heading = compass.read(reading, 1.0)
+        m = est.step(_frame(ground, 6.0 * k, 3.0 * k, true), heading, 1.0, 2.0, 0.02, turn_deg=-compass.offset_deg)
+        if k:
+            assert m is not None and m.rotation_deg is not None, k
+            assert abs(m.east_m - 6) < 0.5 and abs(m.north_m - 3) < 0.5, (k, m)
+            compass.rotated(m.rotation_deg)
+            heading -= m.rotation_deg
+        raw.append(reading - true)
+        steady.append((heading - true + 180) % 360 - 180)
+    # the steadied reading at frame k carries the mean of the errors up to frame k - 1 (the
+    # rotation measured at k takes off this reading's own)
+    means = [raw[0]] + [float(np.mean(raw[:k])) for k in range(1, 40)]
+    assert max(abs(e - m) for e, m in zip(steady, means)) < 0.3, (steady, means)
+    assert max(abs(np.diff(steady))) < 0.5 and max(abs(np.diff(raw))) > 2.0
 
 
 def test_lost_frames_have_no_position_and_errors_are_geodesic(demo_flight):
@@ -424,6 +471,24 @@ def test_a_lost_frame_ends_with_the_fine_stage_at_the_stores_scale(demo_flight):
     assert found[1.0][1] < 10 and found[None][1] < 10, found
     with pytest.raises(QueryError, match="fine stage"):
         TrackOptions(search_fine_scale=0.5)
+
+
+def test_a_warm_up_searches_and_leaves_the_tracker_as_it_was(demo_flight):
+    """The loop's warm-up (before a real-time clock starts) runs the network on the first frame,
+    and the tracker then tracks that frame as a fresh one does: the same state, answer and
+    compass."""
+    from localize.track import Tracker
+
+    (image, gsd, r, truth), locators, pixels = _first_frame_locator(demo_flight[0])
+    with locators:
+        warmed, fresh = Tracker(locators), Tracker(locators)
+        warmed.warm_up(image, r.heading_deg, r.altitude_m, r.fov_deg)
+        assert pixels, "no network pass in the warm-up"
+        assert warmed.track is None and not warmed.hypotheses and warmed.compass.readings == 0
+        a = warmed.step(image, r.time_s, r.heading_deg, r.altitude_m, r.fov_deg)
+        b = fresh.step(image, r.time_s, r.heading_deg, r.altitude_m, r.fov_deg)
+    assert (a.state, a.answer_lon, a.answer_lat, a.heading_deg) == (b.state, b.answer_lon, b.answer_lat, b.heading_deg)
+    assert len(warmed.hypotheses) == len(fresh.hypotheses)
 
 
 def test_districts_searched_for_one_frame_share_its_network_pass(demo_flight):
