@@ -40,17 +40,14 @@ def _spread(e: list[float]) -> dict:
             "largest_step": round(float(np.abs(np.diff(a)).max()), 3) if len(a) > 1 else None}
 
 
-def measure(folder: Path, memory_s: float) -> dict:
-    """The figures of one flight folder (see the module's docstring)."""
+def measure(flight, memory_s: float) -> dict:
+    """The figures of one flight (:class:`localize.flight.Flight` with its truth; see the module's
+    docstring)."""
     import cv2
 
-    from localize.flight import read_flight
     from localize.motion import MotionEstimator, SteadyCompass
     from localize.queries import gsd_from_camera
 
-    flight = read_flight(folder)
-    if flight.truth is None:
-        raise SystemExit(f"{folder} has no poses.geojson: the truth is needed")
     est, plain, compass = MotionEstimator(), MotionEstimator(align=False), SteadyCompass(memory_s)
     raw, steady, means, rot_err, ms_align, ms_plain = [], [], [], [], [], []
     last_time, last_view_error = None, None
@@ -83,7 +80,7 @@ def measure(folder: Path, memory_s: float) -> dict:
         # the view kept for the next frame is at the steadied heading (the rotation taken off)
         last_view_error = err if m is not None else view_error
     e = np.asarray(rot_err, np.float64)
-    return {"flight": folder.name, "frames": len(raw), "rotations": len(e),
+    return {"flight": flight.root.name, "frames": len(raw), "rotations": len(e),
             "rotation_error_deg": {"median": round(float(np.median(e)), 4), "p90": round(float(np.percentile(e, 90)), 4),
                                    "max": round(float(e.max()), 4)} if len(e) else None,
             "raw_error_deg": _spread(raw), "steady_error_deg": _spread(steady),
@@ -100,15 +97,18 @@ def main() -> None:
     from localize.errors import FlightError
     from localize.flight import read_flight
 
+    flights = []
     for folder in args.flights:  # every folder checked before the work (a bad one: one line, exit 2)
         try:
-            read_flight(folder)
+            flights.append(read_flight(folder))
         except FlightError as exc:
             ap.error(str(exc))
+        if flights[-1].truth is None:
+            ap.error(f"{folder} has no poses.geojson: the truth is needed")
     if not args.memory_s > 0:
         ap.error(f"--memory-s must be positive, got {args.memory_s}")
-    for folder in args.flights:
-        print(json.dumps(measure(folder, args.memory_s)), flush=True)
+    for flight in flights:
+        print(json.dumps(measure(flight, args.memory_s)), flush=True)
 
 
 if __name__ == "__main__":

@@ -120,25 +120,31 @@ class DroneLoop:
         self.missing: dict[str, int] = {}  # frames skipped for a reading nobody gave, by reading
 
     # -- one frame ------------------------------------------------------------------------------
-    def _warm_up(self, fr: FootageFrame) -> None:
-        """Track the first frame once with a throwaway tracker (:meth:`Tracker.warm_up`) before the
-        clock starts; skipped when its readings are not all known yet."""
-        ap = self.autopilot.readings() if self.autopilot is not None else AutopilotReadings()
-        heading = ap.heading_deg if ap.heading_deg is not None else fr.heading_deg
-        alt = ap.altitude_m if ap.altitude_m is not None else fr.altitude_m
-        fov = fr.fov_deg if self.opt.calibration is None else self.opt.calibration.fov_deg()
-        if alt is None or fov is None:
-            return
-        image = fr.image if self.opt.calibration is None else undistort(fr.image, self.opt.calibration)
-        self.tracker.warm_up(image, heading, alt, fov, pitch_deg=fr.pitch_deg, roll_deg=fr.roll_deg)
-
-    def _track(self, fr: FootageFrame, live: bool) -> tuple[FrameTrack | None, TrackState | None, float | None]:
+    def _readings(self, fr: FootageFrame) -> tuple[float | None, float | None, float | None, float | None]:
+        """A frame's heading, altitude above the ground, field of view and altitude above sea level:
+        the autopilot's where it gave them, else the footage's (the field of view the
+        calibration's when one is given; the sea level's ``LoopOptions.alt_amsl_m`` last)."""
         ap = self.autopilot.readings() if self.autopilot is not None else AutopilotReadings()
         heading = ap.heading_deg if ap.heading_deg is not None else fr.heading_deg
         alt = ap.altitude_m if ap.altitude_m is not None else fr.altitude_m
         amsl = ap.alt_amsl_m if ap.alt_amsl_m is not None else fr.alt_amsl_m
         amsl = amsl if amsl is not None else self.opt.alt_amsl_m
         fov = fr.fov_deg if self.opt.calibration is None else self.opt.calibration.fov_deg()
+        return heading, alt, fov, amsl
+
+    def _image(self, fr: FootageFrame) -> np.ndarray:
+        """The frame's image, undistorted by the calibration when one is given."""
+        return fr.image if self.opt.calibration is None else undistort(fr.image, self.opt.calibration)
+
+    def _warm_up(self, fr: FootageFrame) -> None:
+        """Track the first frame once with a throwaway tracker (:meth:`Tracker.warm_up`) before the
+        clock starts; skipped when its readings are not all known yet."""
+        heading, alt, fov, _ = self._readings(fr)
+        if alt is not None and fov is not None:
+            self.tracker.warm_up(self._image(fr), heading, alt, fov, pitch_deg=fr.pitch_deg, roll_deg=fr.roll_deg)
+
+    def _track(self, fr: FootageFrame, live: bool) -> tuple[FrameTrack | None, TrackState | None, float | None]:
+        heading, alt, fov, amsl = self._readings(fr)
         for name, value in (("altitude", alt), ("field of view", fov)):
             if value is None:
                 if not (live or self.autopilot is not None) or name == "field of view":
@@ -147,8 +153,7 @@ class DroneLoop:
                                        "an autopilot link that sends it")
                 self.missing[name] = self.missing.get(name, 0) + 1
                 return None, None, amsl
-        image = fr.image if self.opt.calibration is None else undistort(fr.image, self.opt.calibration)
-        ft = self.tracker.step(image, fr.time_s, heading, alt, fov, frame=fr.index, name=fr.name,
+        ft = self.tracker.step(self._image(fr), fr.time_s, heading, alt, fov, frame=fr.index, name=fr.name,
                                pitch_deg=fr.pitch_deg, roll_deg=fr.roll_deg)
         if self.on_frame is not None:
             self.on_frame(ft, fr)

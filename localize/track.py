@@ -627,7 +627,7 @@ class Tracker:
             t1 = time.perf_counter()
             motion = self._motion(image, heading_deg, gsd_m)
             motion_ms = 1000 * (time.perf_counter() - t1)
-            if motion is not None and motion.rotation_deg is not None and opt.steady_compass:
+            if motion is not None and motion.rotation_deg is not None:  # measured only when steadying
                 # the reading was off by this much more than the last frame's: take it off
                 self.compass.rotated(motion.rotation_deg)
                 heading_deg = (heading_deg - motion.rotation_deg) % 360.0
