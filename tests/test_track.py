@@ -108,6 +108,12 @@ def test_the_compass_steadied_by_the_imagery_keeps_the_readings_mean_error():
     means = [raw[0]] + [float(np.mean(raw[:k])) for k in range(1, 40)]
     assert max(abs(e - m) for e, m in zip(steady, means)) < 0.3, (steady, means)
     assert max(abs(np.diff(steady))) < 0.5 and max(abs(np.diff(raw))) > 2.0
+    from localize.errors import QueryError
+    from localize.track import TrackOptions
+
+    for memory in (0.0, -5.0, float("nan")):  # a memory that is no length of time is refused up front
+        with pytest.raises(QueryError, match="compass_memory_s must be positive"):
+            TrackOptions(compass_memory_s=memory)
 
 
 def test_lost_frames_have_no_position_and_errors_are_geodesic(demo_flight):
