@@ -59,6 +59,8 @@ MARGIN_SCALE = 0.02
 QUADRANT_SEARCH_PX = 24.0
 #: The most a quadrant fit may miss its quadrants by (map px, RMS) for its turn to count.
 TURN_FIT_PX = 3.0
+#: The least a quadrant's match is taken to miss by, in refinement cells (its peak is interpolated).
+FIT_FLOOR_CELLS = 0.1
 #: A search of at least this many poses ranks them first by the structure correlation (cheap: no
 #: network) and runs the network only for the :data:`PRUNE_KEEP` best and the poses next to them
 #: (the margin: on NAIP the true heading is the best-ranked one for 75% of queries, among the best
@@ -170,6 +172,9 @@ class Candidate:
     rank: int
     refined: bool
     scale: float = 1.0  # estimated GSD factor: the image's ground metres per pixel are gsd_m * scale
+    #: the standard error of the quadrant fit's heading (degrees), from how far its four quadrants
+    #: miss the fit (:meth:`DistrictSearch.turn`); None without a fit
+    heading_sigma_deg: float | None = None
     source: str = "descriptor"  # what proposed it: "descriptor" or "structure"
     structure: float | None = None  # the orientation fields' correlation where it lies (structure stores)
     support: float | None = None
@@ -577,6 +582,11 @@ class DistrictSearch:
             return False
         best.heading_deg = float((best.heading_deg + angle) % 360.0)  # clockwise in map px is clockwise on the ground
         best.scale = float(best.scale * stretch)
+        # least squares of a turn, a scale and a shift (4 parameters) on 8 coordinates: the misses'
+        # deviation per coordinate over its 4 degrees of freedom (at least FIT_FLOOR_CELLS), across
+        # the quadrants' spread about the centre
+        sigma = max(math.sqrt(float(np.sum((q - fit) ** 2)) / 4.0), FIT_FLOOR_CELLS * ref.cell_px)
+        best.heading_sigma_deg = math.degrees(sigma / (stretch * math.sqrt(float(np.sum(p * p)))))
         return True
 
     def context(self, found: list[Candidate]) -> None:

@@ -121,6 +121,10 @@ class TrackOptions:
         is on probation), a search around the prediction whose answer is too unsure for a fix is
         tried again at the heading turned ``near_turn_deg`` either way (0: never); the most
         confident answer is kept.
+    weigh_fits:
+        Learn the compass bias from each fix's heading by the standard error of its quadrant fit
+        (a Kalman filter: a sharp map's fixes set it at once), rather than by a fixed 0.3 of
+        each fix's difference (:meth:`Tracker._learn`).
     max_misses:
         Frames in a row without a fix before the track is lost (it coasts on the motion until
         then).
@@ -222,6 +226,7 @@ class TrackOptions:
     votes: int = 5
     single_frame: bool = False
     single_every: int = 1
+    weigh_fits: bool = True
 
     def __post_init__(self) -> None:
         if self.search_fine_scale is not None:
@@ -371,6 +376,14 @@ LEAST_TURN_DEG, LEAST_SCALE = 5.0, 0.04
 #: as fixes, hold the calibration where it is: taken at any error, the calibration's scale kept
 #: NAIP seed 1 3-5% over the truth for a dozen frames, its answers 14-23 m off.
 SEARCH_SCALE_SIGMA = 0.02
+#: A quadrant fit's standard error is taken this many times larger: consecutive fixes over the
+#: same ground share their fits' errors (lag-1 correlation 0.2-0.9 on the 13 flights), and the
+#: four quadrants' misses understate them (by 0.9-1.2 times).
+FIT_INFLATION = 2.5
+#: How fast the compass bias left after steadying wanders (degrees^2 a second): with a coarse
+#: map's fits (NAIP's: 3 degrees each, inflated) a fix then moves the bias by 0.28 of its
+#: difference, as the fixed share of 0.3 that it replaces did.
+COMPASS_WANDER_DEG2_S = 1.0
 #: Squared Mahalanobis distance a fix may lie from the prediction (99.9 % of a 2-D normal).
 GATE = 13.8
 
@@ -434,6 +447,8 @@ class Tracker:
         self.compass_bias = 0.0  # degrees: steadied compass reading minus the estimated heading
         self.compass = SteadyCompass(self.opt.compass_memory_s)  # see steady_compass
         self.heading_fixes = 0  # fixes the compass bias was learnt from
+        self.bias_var = self.opt.heading_tolerance_deg ** 2  # the compass bias's variance (degrees^2)
+        self.bias_time: float | None = None  # when it was last learnt (s)
         self.last_time: float | None = None
         self.last_heading: float | None = None  # the compass's reading at the last frame (degrees)
         self.turn = (0.0, 0.0)  # the compass's turn over the last interval (radians, seconds)
@@ -461,7 +476,9 @@ class Tracker:
         error is under :data:`SEARCH_SCALE_SIGMA`, else 1 (the altimeter as it reads). Not each
         fix's own scale: its quadrant fit (:meth:`localize.search.DistrictSearch.turn`) spans half
         a window (40 px on NAIP's 5 m map, 2.5% a pixel), and consecutive frames over the same
-        ground share its error."""
+        ground share its error. (Taken by their standard errors, the sharp fits of the synthetic
+        city and Joplin set it within 0.3% at once, and changed the tracks' medians by 0.1 m
+        at most, either way: docs/experiments.md.)"""
         c = self.correction
         return float(abs(c)) if self.correction_sigma[1] <= SEARCH_SCALE_SIGMA else 1.0
 
@@ -741,7 +758,7 @@ class Tracker:
                 self.track.update(z, sigma)
                 fix = True
                 if not self.probation:  # the biases are learnt from a track that has shown itself
-                    self._learn(answer, heading_deg)
+                    self._learn(answer, heading_deg, time_s)
                     self._calibrate(answer)
         contradicted = not fix and self._counts(answer)
         self.misses = 0 if fix else self.misses + 1
@@ -856,13 +873,29 @@ class Tracker:
             return None
         return self.loc.district_of(lon, lat) or self.loc.covering(lon, lat)
 
-    def _learn(self, answer: Candidate, heading_deg: float | None) -> None:
-        """The compass bias from a fix's estimated heading (a running mean, so one poor estimate
-        moves it little). The altimeter's scale is the motion calibration's (:attr:`altitude_scale`)."""
-        if heading_deg is not None and answer.heading_deg is not None:
-            bias = (heading_deg - answer.heading_deg + 180) % 360 - 180
-            self.compass_bias += 0.3 * ((bias - self.compass_bias + 180) % 360 - 180)
-            self.heading_fixes += 1
+    def _learn(self, answer: Candidate, heading_deg: float | None, time_s: float) -> None:
+        """The compass bias from a fix's estimated heading. With ``weigh_fits``, a scalar Kalman
+        filter that wanders by :data:`COMPASS_WANDER_DEG2_S`, each fix weighed by its quadrant
+        fit's standard error (:attr:`~localize.search.Candidate.heading_sigma_deg`) times
+        :data:`FIT_INFLATION`: a sharp map's fits (the synthetic city, Joplin: 0.16-0.3 degrees)
+        set it at once, a coarse one's (NAIP: 1.2 degrees) move it by about 0.3 of their
+        difference; an answer without a fit, at a heading tried off the reading
+        (``near_turn_deg``), counts with that turn as its error. Else a running mean (0.3 of
+        each difference). The altimeter's scale is the motion calibration's (:attr:`altitude_scale`)."""
+        if heading_deg is None or answer.heading_deg is None:
+            return
+        miss = ((heading_deg - answer.heading_deg + 180) % 360 - 180 - self.compass_bias + 180) % 360 - 180
+        if not self.opt.weigh_fits:
+            self.compass_bias += 0.3 * miss
+        elif answer.heading_sigma_deg is not None or abs(miss) > 1e-6:  # else the search's own heading: no news
+            sigma = (FIT_INFLATION * answer.heading_sigma_deg if answer.heading_sigma_deg is not None
+                     else self.opt.near_turn_deg)
+            var = self.bias_var + COMPASS_WANDER_DEG2_S * (0.0 if self.bias_time is None else
+                                                           max(time_s - self.bias_time, 0.0))
+            gain = var / (var + sigma ** 2)
+            self.compass_bias += gain * miss
+            self.bias_var, self.bias_time = (1 - gain) * var, time_s
+        self.heading_fixes += 1
 
 
 class SingleFrames:

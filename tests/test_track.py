@@ -398,8 +398,8 @@ def test_the_motion_is_calibrated_by_fixes_spread_enough(step_m, learnt):
     """The turn and scale that map the odometry onto the fixes are learnt from fixes spread along
     the flight (300 m: the true 4 degrees and 4 %, to within 2 degrees), while fixes along 30 m,
     whose shared errors would swing them, leave them near the prior (no turn, no scale) and
-    unsure. The scale learnt is the searches' too (the altimeter's bias) once it is that sure,
-    whatever a fix's own scale says."""
+    unsure. The scale learnt is the searches' too (the altimeter's bias) once it is that sure; a
+    fix without a quadrant fit adds nothing to it."""
     from types import SimpleNamespace
 
     from localize.track import Tracker
@@ -423,8 +423,45 @@ def test_the_motion_is_calibrated_by_fixes_spread_enough(step_m, learnt):
     # reading stands), never by a fix's own (quadrant-fit) scale
     searched = abs(c) if learnt else 1.0
     assert tracker.altitude_scale == pytest.approx(searched)
-    tracker._learn(SimpleNamespace(heading_deg=None, scale=1.06), None)
+    tracker._learn(SimpleNamespace(heading_deg=None, scale=1.06), None, 0.0)
     assert tracker.altitude_scale == pytest.approx(searched)
+
+
+def _fix(heading_deg, sigma_deg):
+    from types import SimpleNamespace
+
+    return SimpleNamespace(heading_deg=heading_deg, heading_sigma_deg=sigma_deg)
+
+
+@pytest.mark.parametrize("sharp", [True, False])
+def test_the_compass_bias_is_learnt_by_the_fits_standard_errors(sharp):
+    """A sharp map's quadrant fit (0.15 degrees, as on the synthetic city) sets the compass bias at
+    its first fix; a coarse one's (1.2 degrees, as on NAIP) less, and once learnt a fix a second
+    moves it by about 0.3 of its difference, as the fixed share did. A fix at a heading tried off
+    the reading, without a fit, counts with that turn as its error; one at the search's own
+    heading, without a fit, changes nothing; without weigh_fits each fix moves it by 0.3."""
+    from localize.track import Tracker, TrackOptions
+
+    tracker = Tracker(lambda footprint_m: None)
+    bias, sigma = 3.0, 0.15 if sharp else 1.2  # the compass reads 3 degrees over
+    tracker._learn(_fix(100.0 - bias, sigma), 100.0, 0.0)
+    if sharp:
+        assert tracker.compass_bias == pytest.approx(bias, abs=0.01)
+    else:
+        assert 0.8 * bias < tracker.compass_bias < bias  # the compass's 10 degrees outweigh it a little
+        for k in range(1, 20):
+            tracker._learn(_fix(100.0 - bias, sigma), 100.0, float(k))
+        assert tracker.compass_bias == pytest.approx(bias, abs=0.01)
+        tracker._learn(_fix(100.0 - bias - 1.0, sigma), 100.0, 20.0)
+        assert 0.2 < tracker.compass_bias - bias < 0.4  # one degree more: about a third of it learnt
+    before = tracker.compass_bias
+    tracker._learn(_fix(100.0 - before, None), 100.0, 21.0)  # the search's own heading: no news
+    assert tracker.compass_bias == pytest.approx(before, abs=1e-9)
+    tracker._learn(_fix(100.0 - before - 4.0, None), 100.0, 22.0)  # a turn tried 4 degrees off, weighed so
+    assert before + 0.5 < tracker.compass_bias < before + 3.0  # part of the way, not all 4 degrees
+    fixed = Tracker(lambda footprint_m: None, TrackOptions(weigh_fits=False))
+    fixed._learn(_fix(100.0 - bias, 0.15), 100.0, 0.0)
+    assert fixed.compass_bias == pytest.approx(0.3 * bias)
 
 
 def _first_frame_locator(out):
