@@ -21,9 +21,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from flight import read_flights  # noqa: E402
 
 
 def main() -> None:
@@ -46,20 +50,11 @@ def main() -> None:
     from catalog.store import DistrictCatalog
     from geotiles.geodesy import GEOD
     from localize.backbones import load_backbone
-    from localize.errors import FlightError, QueryError
-    from localize.flight import read_flight
+    from localize.errors import QueryError
     from localize.perspective import nadir_view
     from localize.queries import gsd_from_camera, read_image
 
-    flights = []  # every folder read and checked before the network loads
-    for folder in args.flights:
-        try:
-            flight = read_flight(folder)
-        except FlightError as exc:
-            ap.error(str(exc))
-        if flight.truth is None:
-            ap.error(f"{folder} holds no poses.geojson: no true pose to search at")
-        flights.append(flight)
+    flights = read_flights(ap, args.flights, "no true pose to search at")  # before the network loads
     cat = DistrictCatalog.open(args.catalog)
     backbone = load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"], runtime=args.runtime,
                              precision=args.precision)

@@ -94,17 +94,10 @@ def main() -> None:
     ap.add_argument("--memory-s", type=float, default=600.0, help="SteadyCompass's memory (s).")
     args = ap.parse_args()
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from localize.errors import FlightError
-    from localize.flight import read_flight
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from flight import read_flights
 
-    flights = []
-    for folder in args.flights:  # every folder checked before the work (a bad one: one line, exit 2)
-        try:
-            flights.append(read_flight(folder))
-        except FlightError as exc:
-            ap.error(str(exc))
-        if flights[-1].truth is None:
-            ap.error(f"{folder} has no poses.geojson: the truth is needed")
+    flights = read_flights(ap, args.flights, "the truth is needed")
     if not args.memory_s > 0:
         ap.error(f"--memory-s must be positive, got {args.memory_s}")
     for flight in flights:

@@ -25,9 +25,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from flight import read_flights  # noqa: E402
 
 #: A fit counts for the searches' scale when this many times its standard error is under 2%.
 SURE_INFLATION, SURE_SCALE = 2.5, 0.02
@@ -79,21 +83,11 @@ def main() -> None:
     from catalog.store import DistrictCatalog
     from localize.backbones import load_backbone
     from localize.classifier import DistrictClassifier
-    from localize.errors import FlightError
-    from localize.flight import read_flight
     from localize.loop import track_flight
     from localize.queries import gsd_from_camera
     from localize.track import TrackOptions
 
-    flights = []  # every folder read and checked before the network loads
-    for folder in args.flights:
-        try:
-            flight = read_flight(folder)
-        except FlightError as exc:
-            ap.error(str(exc))
-        if flight.truth is None:
-            ap.error(f"{folder} holds no poses.geojson: no truth to compare the fits with")
-        flights.append(flight)
+    flights = read_flights(ap, args.flights, "no truth to compare the fits with")  # before the network loads
     cat = DistrictCatalog.open(args.catalog)
     backbone = load_backbone(INDEX_PARAMS["backbone"], INDEX_PARAMS["weights"], runtime=args.runtime,
                              precision=args.precision)

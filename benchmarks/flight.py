@@ -50,6 +50,25 @@ def seeds_arg(text: str) -> list[int]:
     return [int(v) for v in text.split(",")]
 
 
+def read_flights(ap: argparse.ArgumentParser, folders: list[Path], truth_for: str | None = None) -> list:
+    """The flight folders (:func:`localize.flight.read_flight`), every one read and checked before
+    any work: a bad one is ``ap``'s one-line error (exit 2), and so is one without poses.geojson
+    when ``truth_for`` says what the truth is needed for."""
+    from localize.errors import FlightError
+    from localize.flight import read_flight
+
+    flights = []
+    for folder in folders:
+        try:
+            flight = read_flight(folder)
+        except FlightError as exc:
+            ap.error(str(exc))
+        if truth_for is not None and flight.truth is None:
+            ap.error(f"{folder} holds no poses.geojson: {truth_for}")
+        flights.append(flight)
+    return flights
+
+
 def synthetic_catalog(work: Path, size: int, window_m: float | None) -> tuple[Path, list[list[float]]]:
     from catalog.build import build
     from catalog.store import DistrictCatalog

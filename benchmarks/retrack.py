@@ -32,7 +32,7 @@ from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from flight import pooled, seeds_arg, track_row  # noqa: E402
+from flight import pooled, read_flights, seeds_arg, track_row  # noqa: E402
 
 
 def variant_arg(text: str) -> dict:
@@ -77,19 +77,13 @@ def main() -> None:
     from catalog.store import DistrictCatalog
     from localize.backbones import load_backbone
     from localize.classifier import DistrictClassifier
-    from localize.errors import FlightError, QueryError
-    from localize.flight import read_flight
+    from localize.errors import QueryError
     from localize.loop import track_flight
     from localize.track import TrackOptions, summarize
     from localize.trackreport import track_csv
 
     # the flights and the variants checked before the network loads (a bad one: one line, exit 2)
-    flights = {}
-    for folder in args.flights:
-        try:
-            flights[folder] = read_flight(folder)
-        except FlightError as exc:
-            ap.error(str(exc))
+    flights = dict(zip(args.flights, read_flights(ap, args.flights)))
     for over in args.variant:
         try:
             TrackOptions(**over)
