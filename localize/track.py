@@ -884,7 +884,7 @@ class Tracker:
         each difference). The altimeter's scale is the motion calibration's (:attr:`altitude_scale`)."""
         if heading_deg is None or answer.heading_deg is None:
             return
-        miss = ((heading_deg - answer.heading_deg + 180) % 360 - 180 - self.compass_bias + 180) % 360 - 180
+        miss = (heading_deg - answer.heading_deg - self.compass_bias + 180) % 360 - 180  # reading less heading, less the bias
         if not self.opt.weigh_fits:
             self.compass_bias += 0.3 * miss
         elif answer.heading_sigma_deg is not None or abs(miss) > 1e-6:  # else the search's own heading: no news

@@ -398,8 +398,8 @@ def test_the_motion_is_calibrated_by_fixes_spread_enough(step_m, learnt):
     """The turn and scale that map the odometry onto the fixes are learnt from fixes spread along
     the flight (300 m: the true 4 degrees and 4 %, to within 2 degrees), while fixes along 30 m,
     whose shared errors would swing them, leave them near the prior (no turn, no scale) and
-    unsure. The scale learnt is the searches' too (the altimeter's bias) once it is that sure; a
-    fix without a quadrant fit adds nothing to it."""
+    unsure. The scale learnt is the searches' too (the altimeter's bias) once it is that sure,
+    whatever a fix's own scale says."""
     from types import SimpleNamespace
 
     from localize.track import Tracker
